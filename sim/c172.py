@@ -1,0 +1,381 @@
+"""The Cessna 172 (JSBSim ``c172p``) as a Gymnasium env: 11 states out, 4 controls in.
+
+Observation: ``Box(11,)`` float32, in this order (the X-Plane gym env's intent, with its
+off-by-one fixed: the three velocities really are the local north, east and down velocities):
+
+====  ======================  ======  =====================================================
+ idx  name                    unit    meaning
+====  ======================  ======  =====================================================
+  0   roll_rate               deg/s   body roll rate P, positive right wing down
+  1   pitch_rate              deg/s   body pitch rate Q, positive nose up
+  2   yaw_rate                deg/s   body yaw rate R, positive nose right
+  3   altitude                ft      altitude above mean sea level
+  4   pitch                   deg     pitch attitude theta, positive nose up
+  5   roll                    deg     roll attitude phi, positive right wing down
+  6   velocity_north          ft/s    local (NED) velocity, north
+  7   velocity_east           ft/s    local (NED) velocity, east
+  8   velocity_down           ft/s    local (NED) velocity, down (climbing is negative)
+  9   altitude_error          ft      target altitude - altitude (positive: climb needed)
+ 10   heading_error           deg     target heading - true heading, wrapped to [-180, 180)
+                                      (positive: turn right)
+====  ======================  ======  =====================================================
+
+The target enters through the two error terms, so one policy can fly any target.
+
+Action: ``Box(-1, 1, (4,))`` float32, the seed's order, in pilot conventions:
+
+====  ==================  =====================================================================
+ idx  control             mapping onto JSBSim
+====  ==================  =====================================================================
+  0   lateral stick       aileron, +1 = full right roll  -> ``fcs/aileron-cmd-norm = a``
+  1   longitudinal stick  elevator, +1 = full aft (nose up) -> ``fcs/elevator-cmd-norm = -a``
+  2   rudder pedals       rudder, +1 = full right (nose right) -> ``fcs/rudder-cmd-norm = -a``
+  3   throttle            -1 = idle, +1 = full -> ``fcs/throttle-cmd-norm = (a + 1) / 2``
+====  ==================  =====================================================================
+
+Out-of-range actions are clipped to [-1, 1]; NaN, Inf or a wrong shape raise ``ValueError``
+before the aircraft moves. The aircraft only moves inside :meth:`C172Env.step`: each step runs
+``sim_hz / agent_hz`` JSBSim integration steps (default 120 Hz / 10 Hz = 12) and nothing
+happens between steps. Reset reloads the initial conditions into the same JSBSim model.
+
+Episodes terminate on failure (``info["termination_reason"]``: ``"altitude_floor"``,
+``"ground_contact"``, ``"loss_of_control"`` or ``"non_finite_state"``) and are truncated, never
+terminated, at the task's time limit (``info["truncation_reason"] = "time_limit"``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from sim.fdm import FPS_PER_KT, FlightDynamics, InitialState
+from sim.tasks import C172Task, Target, make_task, replace_nested, reward, wrap_degrees
+
+OBSERVATION_FIELDS: tuple[str, ...] = (
+    "roll_rate",
+    "pitch_rate",
+    "yaw_rate",
+    "altitude",
+    "pitch",
+    "roll",
+    "velocity_north",
+    "velocity_east",
+    "velocity_down",
+    "altitude_error",
+    "heading_error",
+)
+ACTION_FIELDS: tuple[str, ...] = ("aileron", "elevator", "rudder", "throttle")
+AIRCRAFT: tuple[str, ...] = ("c172p", "c172x")
+
+# JSBSim properties behind the controls (in ACTION_FIELDS order) and the observation.
+CONTROL_PROPERTIES: tuple[str, ...] = (
+    "fcs/aileron-cmd-norm",
+    "fcs/elevator-cmd-norm",
+    "fcs/rudder-cmd-norm",
+    "fcs/throttle-cmd-norm",
+)
+STATE_PROPERTIES: tuple[str, ...] = (
+    "velocities/p-rad_sec",
+    "velocities/q-rad_sec",
+    "velocities/r-rad_sec",
+    "position/h-sl-ft",
+    "attitude/theta-rad",
+    "attitude/phi-rad",
+    "velocities/v-north-fps",
+    "velocities/v-east-fps",
+    "velocities/v-down-fps",
+    "attitude/psi-rad",
+)
+FAILURE_PROPERTIES: tuple[str, ...] = ("gear/wow", "position/h-agl-ft")
+
+_OBS_LIMIT = np.array(
+    [720.0, 720.0, 720.0, 60_000.0, 90.0, 180.0, 1000.0, 1000.0, 1000.0, 60_000.0, 180.0],
+    dtype=np.float32,
+)
+_RAD2DEG = 180.0 / math.pi
+# Reset options that may change per episode; the rates fix what one observation means.
+_EPISODE_OPTIONS = frozenset(
+    {"target", "bands", "initial", "target_steps", "weather", "reward", "limits", "episode_s"}
+)
+
+
+def action_to_controls(action: Any) -> tuple[float, float, float, float]:
+    """Validate an action and map it to JSBSim's aileron, elevator, rudder and throttle commands.
+
+    Raises ``ValueError`` for a wrong shape or a non-finite value; clips the rest to [-1, 1].
+    """
+    if type(action) is not np.ndarray or action.dtype.kind != "f":
+        try:
+            action = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"action must be 4 numbers, got {action!r}") from exc
+    if action.shape != (4,):
+        raise ValueError(f"action must have shape (4,), got shape {action.shape}")
+    ail, ele, rud, thr = action.tolist()
+    if not math.isfinite(ail + ele + rud + thr):
+        raise ValueError(f"action must be finite, got {action.tolist()}")
+    ail = min(max(ail, -1.0), 1.0)
+    ele = min(max(ele, -1.0), 1.0)
+    rud = min(max(rud, -1.0), 1.0)
+    thr = min(max(thr, -1.0), 1.0)
+    return ail, -ele, -rud, 0.5 * (thr + 1.0)
+
+
+class C172Env(gym.Env[np.ndarray, np.ndarray]):
+    """Cessna 172 heading and altitude tasks on JSBSim. See the module docstring for spaces.
+
+    Args:
+        task: a preset name from :data:`sim.tasks.TASKS` or a :class:`~sim.tasks.C172Task`.
+        render_mode: only ``None``; the bus, MCAP and MAVLink show the flight instead.
+        aircraft: the JSBSim model, ``"c172p"`` (no autopilot) or ``"c172x"`` (carries JSBSim's
+            own autopilot, whose outputs add to the agent's commands; used as a reference).
+        **overrides: nested task overrides, e.g. ``weather={"turbulence": "light"}``.
+    """
+
+    metadata = {"render_modes": []}  # noqa: RUF012  (Gymnasium's class attribute)
+
+    def __init__(
+        self,
+        task: str | C172Task = "hold",
+        render_mode: str | None = None,
+        aircraft: str = "c172p",
+        **overrides: Any,
+    ) -> None:
+        if render_mode is not None:
+            raise ValueError(
+                f"C172Env renders nothing; render_mode must be None, got {render_mode!r}"
+            )
+        if aircraft not in AIRCRAFT:
+            raise ValueError(f"aircraft must be one of {AIRCRAFT}, got {aircraft!r}")
+        self.task = make_task(task, **overrides)
+        self.observation_space = gym.spaces.Box(-_OBS_LIMIT, _OBS_LIMIT, dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
+        self.sim = FlightDynamics(aircraft, self.task.sim_hz)
+        # Bound node accessors: the hot path pays no property-name lookups.
+        self._control_setters = tuple(self.sim.node(n).set_double_value for n in CONTROL_PROPERTIES)
+        self._state_getters = tuple(self.sim.node(n).get_double_value for n in STATE_PROPERTIES)
+        self._wow, self._agl = (self.sim.node(n).get_double_value for n in FAILURE_PROPERTIES)
+        self._episode = self.task
+        self._target = self.task.target
+        self._schedule: list[tuple[int, Target]] = []
+        self._steps = 0
+        self._substeps, self._max_steps = self.task.substeps, self.task.max_steps
+        self._needs_reset = True
+
+    # -- Gymnasium API -------------------------------------------------------------------------
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode. ``options`` override the task for this episode only (nested dicts)."""
+        episode = self._episode_task(options)  # validate before touching any state
+        super().reset(seed=seed)
+        rng = self.np_random
+        self._episode = episode
+        self._substeps, self._max_steps = episode.substeps, episode.max_steps
+        ic = episode.initial
+        target = episode.target
+
+        def jitter(width: float) -> float:
+            return float(rng.uniform(-width, width)) if width > 0 else 0.0
+
+        state = InitialState(
+            latitude_deg=ic.latitude_deg,
+            longitude_deg=ic.longitude_deg,
+            altitude_ft=target.altitude_ft + ic.altitude_offset_ft + jitter(ic.altitude_jitter_ft),
+            heading_deg=(target.heading_deg + ic.heading_offset_deg + jitter(ic.heading_jitter_deg))
+            % 360.0,
+            pitch_deg=ic.pitch_deg + jitter(ic.pitch_jitter_deg),
+            roll_deg=ic.roll_deg + jitter(ic.roll_jitter_deg),
+            airspeed_kcas=ic.airspeed_kcas + jitter(ic.airspeed_jitter_kts),
+            wind_speed_kts=episode.weather.wind_speed_kts,
+            wind_from_deg=episode.weather.wind_from_deg,
+        )
+        self.sim.reset(
+            state,
+            random_seed=int(rng.integers(0, 2**31 - 1)),
+            turbulence=episode.weather.turbulence,
+        )
+        info: dict[str, Any] = {}
+        if ic.trim:
+            self.sim["fcs/throttle-cmd-norm"] = 0.7
+            info["trimmed"] = self.sim.trim()
+            info["trim_throttle"] = 2.0 * self.sim["fcs/throttle-cmd-norm"] - 1.0
+        self._target = target
+        self._schedule = self._target_schedule(rng)
+        self._steps = 0
+        self._needs_reset = False
+        info.update(self._target_info())
+        return np.array(self._read_state(), dtype=np.float32), info
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step(), and after an episode ends")
+        set_aileron, set_elevator, set_rudder, set_throttle = self._control_setters
+        aileron, elevator, rudder, throttle = action_to_controls(action)
+        set_aileron(aileron)
+        set_elevator(elevator)
+        set_rudder(rudder)
+        set_throttle(throttle)
+        run = self.sim.fdm.run
+        for _ in range(self._substeps):
+            run()
+        self._steps += 1
+
+        info = self._target_info()
+        if self._schedule and self._schedule[0][0] == self._steps:
+            self._target = self._schedule.pop(0)[1]
+            info = self._target_info()
+            info["target_changed"] = True
+        state = self._read_state()
+
+        failure = self._failure(state)
+        if failure:
+            info["termination_reason"] = failure
+            step_reward = self._episode.reward.failure_reward
+        else:
+            altitude_error, heading_error = state[9], state[10]
+            step_reward = reward(altitude_error, heading_error, self._episode.reward)
+            bands = self._episode.bands
+            info["in_band"] = (
+                abs(altitude_error) <= bands.altitude_ft and abs(heading_error) <= bands.heading_deg
+            )
+        truncated = not failure and self._steps >= self._max_steps
+        if truncated:
+            info["truncation_reason"] = "time_limit"
+        self._needs_reset = bool(failure) or truncated
+        return np.array(state, dtype=np.float32), step_reward, bool(failure), truncated, info
+
+    def close(self) -> None:
+        self.sim.close()
+
+    # -- for the bridge, the autopilot service and scripts ------------------------------------
+
+    @property
+    def target(self) -> Target:
+        """The target currently commanded."""
+        return self._target
+
+    def set_target(
+        self, heading_deg: float | None = None, altitude_ft: float | None = None
+    ) -> None:
+        """Command a new target now (validated; the observation's errors follow it)."""
+        self._target = replace_nested(
+            self._target,
+            {
+                k: v
+                for k, v in (("heading_deg", heading_deg), ("altitude_ft", altitude_ft))
+                if v is not None
+            },
+        )
+
+    def telemetry(self) -> dict[str, float | bool]:
+        """The full state record for the bus, MCAP and MAVLink (SI-free aviation units)."""
+        fdm = self.sim.fdm
+        return {
+            "time_s": fdm["simulation/sim-time-sec"],
+            "latitude_deg": fdm["position/lat-geod-deg"],
+            "longitude_deg": fdm["position/long-gc-deg"],
+            "altitude_ft": fdm["position/h-sl-ft"],
+            "altitude_agl_ft": fdm["position/h-agl-ft"],
+            "heading_true_deg": fdm["attitude/psi-deg"],
+            "pitch_deg": fdm["attitude/theta-deg"],
+            "roll_deg": fdm["attitude/phi-deg"],
+            "roll_rate_dps": fdm["velocities/p-rad_sec"] * _RAD2DEG,
+            "pitch_rate_dps": fdm["velocities/q-rad_sec"] * _RAD2DEG,
+            "yaw_rate_dps": fdm["velocities/r-rad_sec"] * _RAD2DEG,
+            "airspeed_kcas": fdm["velocities/vc-kts"],
+            "airspeed_ktas": fdm["velocities/vtrue-kts"],
+            "groundspeed_kts": fdm["velocities/vg-fps"] / FPS_PER_KT,
+            "vertical_speed_fpm": fdm["velocities/h-dot-fps"] * 60.0,
+            "velocity_north_fps": fdm["velocities/v-north-fps"],
+            "velocity_east_fps": fdm["velocities/v-east-fps"],
+            "velocity_down_fps": fdm["velocities/v-down-fps"],
+            "load_factor": fdm["forces/load-factor"],
+            "alpha_deg": fdm["aero/alpha-deg"],
+            "beta_deg": fdm["aero/beta-deg"],
+            "aileron_deg": fdm["fcs/left-aileron-pos-deg"],
+            "elevator_deg": fdm["fcs/elevator-pos-deg"],
+            "rudder_deg": fdm["fcs/rudder-pos-deg"],
+            "throttle": fdm["fcs/throttle-pos-norm"],
+            "engine_rpm": fdm["propulsion/engine/engine-rpm"],
+            "on_ground": fdm["gear/wow"] > 0.0,
+            "target_heading_deg": self._target.heading_deg,
+            "target_altitude_ft": self._target.altitude_ft,
+        }
+
+    # -- internals ------------------------------------------------------------------------------
+
+    def _episode_task(self, options: dict[str, Any] | None) -> C172Task:
+        if not options:
+            return self.task
+        fixed = set(options) - _EPISODE_OPTIONS
+        if fixed:
+            raise ValueError(
+                f"reset options {sorted(fixed)} cannot change per episode; "
+                f"allowed: {sorted(_EPISODE_OPTIONS)}"
+            )
+        return replace_nested(self.task, options)
+
+    def _target_schedule(self, rng: np.random.Generator) -> list[tuple[int, Target]]:
+        steps = self._episode.target_steps
+        if steps.count == 0:
+            return []
+        interval = self._episode.max_steps / (steps.count + 1)
+        schedule = []
+        heading, altitude = self._target.heading_deg, self._target.altitude_ft
+        low, high = steps.altitude_limits_ft
+        for k in range(steps.count):
+            at = round((k + 1 + rng.uniform(-0.25, 0.25)) * interval)
+            heading = (
+                heading + rng.choice((-1.0, 1.0)) * rng.uniform(*steps.heading_change_deg)
+            ) % 360.0
+            climb = rng.choice((-1.0, 1.0)) * rng.uniform(*steps.altitude_change_ft)
+            if not low <= altitude + climb <= high:  # the other way, then inside the limits
+                climb = -climb
+            altitude = min(max(altitude + climb, low), high)
+            schedule.append(
+                (max(1, at), Target(heading_deg=float(heading), altitude_ft=float(altitude)))
+            )
+        return schedule
+
+    def _read_state(self) -> tuple[float, ...]:
+        """The 11 observed values, in :data:`OBSERVATION_FIELDS` order, as Python floats."""
+        p, q, r, altitude, theta, phi, v_north, v_east, v_down, psi = (
+            get() for get in self._state_getters
+        )
+        return (
+            p * _RAD2DEG,
+            q * _RAD2DEG,
+            r * _RAD2DEG,
+            altitude,
+            theta * _RAD2DEG,
+            phi * _RAD2DEG,
+            v_north,
+            v_east,
+            v_down,
+            self._target.altitude_ft - altitude,
+            wrap_degrees(self._target.heading_deg - psi * _RAD2DEG),
+        )
+
+    def _failure(self, state: tuple[float, ...]) -> str:
+        """The reason this state ends the episode, or ``""`` while it flies on."""
+        if not math.isfinite(sum(state)):
+            return "non_finite_state"
+        limits = self._episode.limits
+        if self._wow() > 0.0:
+            return "ground_contact"
+        if self._agl() < limits.floor_agl_ft:
+            return "altitude_floor"
+        if abs(state[5]) > limits.max_roll_deg or abs(state[4]) > limits.max_pitch_deg:
+            return "loss_of_control"
+        return ""
+
+    def _target_info(self) -> dict[str, Any]:
+        return {
+            "target_heading_deg": self._target.heading_deg,
+            "target_altitude_ft": self._target.altitude_ft,
+        }

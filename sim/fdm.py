@@ -1,0 +1,221 @@
+"""A quiet, headless JSBSim flight dynamics model with exactly repeatable resets.
+
+JSBSim's ``reset_to_initial_conditions`` re-runs the initial conditions held in its
+``FGInitialCondition`` object. Setting that object through ``ic/*`` properties is not
+idempotent: every setter converts through the previous position, speed and wind, so the same
+values written before two resets leave round-off differences (about 1e-12) that then grow along
+the trajectory. Loading a version-2 initialisation file instead sets position (ECEF), attitude
+(local frame) and velocity (local NED frame) directly, which makes every reset from the same
+:class:`InitialState` bit-identical, whatever was flown before.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import shutil
+import sys
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from xml.etree import ElementTree
+
+import jsbsim
+
+# WGS84 semi-axes in feet, as JSBSim's FGInertial uses them.
+_SEMI_MAJOR_FT = 20925646.32546
+_SEMI_MINOR_FT = 20855486.5951
+_ECCENTRICITY_SQ = 1.0 - (_SEMI_MINOR_FT / _SEMI_MAJOR_FT) ** 2
+FPS_PER_KT = 1.6878098571011957
+
+# Milspec turbulence (JSBSim turb-type 3): wind at 20 ft AGL and the probability-of-exceedance
+# index, after MIL-HDBK-1797 (light 15 kt / 1e-2, moderate 30 kt / 1e-3, severe 45 kt / 1e-5).
+_MILSPEC = {"light": (15.0, 3), "moderate": (30.0, 4), "severe": (45.0, 6)}
+_TURB_TYPE_MILSPEC = 3
+
+
+@contextlib.contextmanager
+def _stdout_silenced() -> Iterator[None]:
+    """Point file descriptor 1 at /dev/null for the block (C++ code writes there directly)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def geodetic_to_ecef_ft(
+    lat_deg: float, lon_deg: float, alt_ft: float
+) -> tuple[float, float, float]:
+    """WGS84 geodetic latitude, longitude and height to Earth-centred, Earth-fixed feet."""
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    n = _SEMI_MAJOR_FT / math.sqrt(1.0 - _ECCENTRICITY_SQ * math.sin(lat) ** 2)
+    return (
+        (n + alt_ft) * math.cos(lat) * math.cos(lon),
+        (n + alt_ft) * math.cos(lat) * math.sin(lon),
+        (n * (1.0 - _ECCENTRICITY_SQ) + alt_ft) * math.sin(lat),
+    )
+
+
+def isa_density_ratio(altitude_ft: float) -> float:
+    """Density ratio sigma of the ISA troposphere at a pressure altitude."""
+    return (1.0 - 6.8755856e-6 * altitude_ft) ** 4.2558797
+
+
+@dataclass(frozen=True)
+class InitialState:
+    """A fully specified start: position, attitude, air-relative speed and the wind."""
+
+    latitude_deg: float
+    longitude_deg: float
+    altitude_ft: float
+    heading_deg: float
+    pitch_deg: float
+    roll_deg: float
+    airspeed_kcas: float
+    wind_speed_kts: float = 0.0
+    wind_from_deg: float = 0.0
+
+    def to_ic_xml(self) -> str:
+        """A JSBSim version-2 initialisation file for this state.
+
+        The air-relative velocity is horizontal along the heading (a level flight path); the
+        file holds the ground velocity, that plus the wind.
+        """
+        x, y, z = geodetic_to_ecef_ft(self.latitude_deg, self.longitude_deg, self.altitude_ft)
+        tas_fps = self.airspeed_kcas * FPS_PER_KT / math.sqrt(isa_density_ratio(self.altitude_ft))
+        psi = math.radians(self.heading_deg)
+        wind_north, wind_east = self.wind_north_east_fps()
+        v_north = tas_fps * math.cos(psi) + wind_north
+        v_east = tas_fps * math.sin(psi) + wind_east
+        return f"""<?xml version="1.0"?>
+<initialize name="skybridge" version="2.0">
+  <position frame="ECEF">
+    <x unit="FT">{x!r}</x> <y unit="FT">{y!r}</y> <z unit="FT">{z!r}</z>
+  </position>
+  <orientation unit="DEG" frame="LOCAL">
+    <roll>{self.roll_deg!r}</roll> <pitch>{self.pitch_deg!r}</pitch> <yaw>{self.heading_deg!r}</yaw>
+  </orientation>
+  <velocity unit="FT/SEC" frame="LOCAL">
+    <x>{v_north!r}</x> <y>{v_east!r}</y> <z>0.0</z>
+  </velocity>
+</initialize>
+"""
+
+    def wind_north_east_fps(self) -> tuple[float, float]:
+        """The wind velocity (ft/s north, east): it blows *from* ``wind_from_deg``."""
+        speed = self.wind_speed_kts * FPS_PER_KT
+        toward = math.radians(self.wind_from_deg + 180.0)
+        return speed * math.cos(toward), speed * math.sin(toward)
+
+
+def _aircraft_without_outputs(model: str, workdir: str) -> str:
+    """An aircraft folder for ``model`` with no ``<output>`` blocks; returns the folder's parent.
+
+    c172x declares a CSV output, and every reset re-opens that still-open file and prints an
+    error. Models without outputs load from the wheel's own folder.
+    """
+    shipped = os.path.join(jsbsim.get_default_root_dir(), "aircraft")
+    model_file = os.path.join(shipped, model, f"{model}.xml")
+    if not os.path.isfile(model_file):
+        return shipped  # load_model reports the unknown model
+    with open(model_file) as f:
+        if "<output" not in f.read():
+            return shipped
+    aircraft = os.path.join(workdir, "aircraft")
+    shutil.copytree(os.path.join(shipped, model), os.path.join(aircraft, model))
+    tree = ElementTree.parse(model_file)
+    for output in tree.getroot().findall("output"):
+        tree.getroot().remove(output)
+    tree.write(os.path.join(aircraft, model, f"{model}.xml"))
+    return aircraft
+
+
+class FlightDynamics:
+    """One JSBSim model, silent and without file output, reset by :meth:`reset`.
+
+    ``fdm[name]`` reads and writes JSBSim properties, as on ``jsbsim.FGFDMExec``.
+    """
+
+    def __init__(self, model: str = "c172p", sim_hz: float = 120.0) -> None:
+        jsbsim.FGJSBBase().debug_lvl = 0  # before construction: silences the start-up banner
+        self.fdm = jsbsim.FGFDMExec(jsbsim.get_default_root_dir())
+        self.fdm.set_debug_level(0)
+        self._workdir = tempfile.mkdtemp(prefix="skybridge-jsbsim-")
+        self.fdm.set_aircraft_path(_aircraft_without_outputs(model, self._workdir))
+        if not self.fdm.load_model(model):
+            shutil.rmtree(self._workdir, ignore_errors=True)
+            raise ValueError(f"JSBSim could not load aircraft model {model!r}")
+        self.fdm.disable_output()
+        self.fdm.set_dt(1.0 / sim_hz)
+        self._ic_path = os.path.join(self._workdir, "reset.xml")
+        self.model = model
+
+    def node(self, name: str) -> jsbsim.FGPropertyNode:
+        """The property node for ``name``: its bound getters and setters skip the name lookup
+        (a ``set_double_value`` costs about 50 ns, ``fdm[name] = v`` several hundred)."""
+        node = self.fdm.get_property_manager().get_node(name)
+        if node is None:
+            raise KeyError(f"{self.model} has no property {name!r}")
+        return node
+
+    def __getitem__(self, name: str) -> float:
+        return self.fdm[name]
+
+    def __setitem__(self, name: str, value: float) -> None:
+        self.fdm[name] = value
+
+    def reset(self, state: InitialState, *, random_seed: int, turbulence: str = "none") -> None:
+        """Put the aircraft at ``state`` with engines running and the given weather."""
+        with open(self._ic_path, "w") as f:
+            f.write(state.to_ic_xml())
+        self.fdm.load_ic(self._ic_path, False)
+        # Wind belongs to the initial conditions: a trim re-runs them and would drop it otherwise.
+        # These setters keep the ground velocity; JSBSim's direction is where the wind blows to.
+        self.fdm["ic/vw-mag-fps"] = state.wind_speed_kts * FPS_PER_KT
+        self.fdm["ic/vw-dir-deg"] = (state.wind_from_deg + 180.0) % 360.0
+        self.fdm.reset_to_initial_conditions(0)
+        # Seeding after the reset restarts the turbulence generator.
+        self.fdm["simulation/randomseed"] = random_seed
+        self.fdm["atmosphere/randomseed"] = random_seed
+        if turbulence == "none":
+            self.fdm["atmosphere/turb-type"] = 0
+        else:
+            wind_20ft_kts, severity = _MILSPEC[turbulence]
+            self.fdm["atmosphere/turb-type"] = _TURB_TYPE_MILSPEC
+            self.fdm["atmosphere/turbulence/milspec/windspeed_at_20ft_AGL-fps"] = (
+                wind_20ft_kts * FPS_PER_KT
+            )
+            self.fdm["atmosphere/turbulence/milspec/severity"] = severity
+        self.fdm["propulsion/set-running"] = -1
+        self.fdm["fcs/mixture-cmd-norm"] = 1.0
+
+    def trim(self) -> bool:
+        """JSBSim's full trim; moves the stick positions onto the trim tabs. False if it fails."""
+        try:
+            with _stdout_silenced():  # JSBSim prints its trim diagnostics on stdout
+                self.fdm["simulation/do_simple_trim"] = 1
+        except jsbsim.TrimFailureError:
+            return False
+        for stick, tab in (
+            ("fcs/aileron-cmd-norm", "fcs/roll-trim-cmd-norm"),
+            ("fcs/elevator-cmd-norm", "fcs/pitch-trim-cmd-norm"),
+            ("fcs/rudder-cmd-norm", "fcs/yaw-trim-cmd-norm"),
+        ):
+            self.fdm[tab] = self.fdm[tab] + self.fdm[stick]
+            self.fdm[stick] = 0.0
+        return True
+
+    def run(self, steps: int) -> None:
+        """Advance ``steps`` integration steps."""
+        run = self.fdm.run
+        for _ in range(steps):
+            run()
+
+    def close(self) -> None:
+        shutil.rmtree(self._workdir, ignore_errors=True)

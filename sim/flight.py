@@ -1,0 +1,81 @@
+"""Fly one episode of the C172 with any policy, keep its log, and summarise it."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from sim.c172 import C172Env
+
+
+class Policy(Protocol):
+    """Anything that maps an observation to an action: a learned policy or the PID baseline."""
+
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray: ...
+
+
+@dataclass
+class FlightLog:
+    """Per-step records of one episode (row ``k`` is the state after action ``k``)."""
+
+    agent_hz: float
+    observations: list[np.ndarray] = field(default_factory=list)
+    actions: list[np.ndarray] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+    targets: list[tuple[float, float]] = field(default_factory=list)
+    in_band: list[bool] = field(default_factory=list)
+    outcome: str = ""
+
+    @property
+    def time_s(self) -> np.ndarray:
+        return np.arange(1, len(self.rewards) + 1) / self.agent_hz
+
+
+def fly_episode(
+    env: C172Env,
+    policy: Policy,
+    seed: int,
+    on_step: Callable[[int], Any] | None = None,
+) -> FlightLog:
+    """Reset ``env`` with ``seed`` and fly ``policy`` until the episode ends."""
+    if hasattr(policy, "reset"):
+        policy.reset()
+    obs, _ = env.reset(seed=seed)
+    log = FlightLog(agent_hz=env.task.agent_hz)
+    while True:
+        action = policy.act(obs, deterministic=True)
+        obs, step_reward, terminated, truncated, info = env.step(action)
+        log.observations.append(obs)
+        log.actions.append(np.asarray(action, dtype=np.float32))
+        log.rewards.append(float(step_reward))
+        log.targets.append((info["target_heading_deg"], info["target_altitude_ft"]))
+        log.in_band.append(bool(info.get("in_band", False)))
+        if on_step is not None:
+            on_step(len(log.rewards))
+        if terminated or truncated:
+            log.outcome = info.get("termination_reason") or info.get("truncation_reason", "")
+            return log
+
+
+def summarize(log: FlightLog, last_s: float = 60.0) -> dict[str, float | str]:
+    """Headline figures: outcome, time in band (whole flight and last ``last_s``), RMS errors."""
+    obs = np.asarray(log.observations, dtype=np.float64)
+    actions = np.asarray(log.actions, dtype=np.float64)
+    in_band = np.asarray(log.in_band, dtype=bool)
+    last = max(1, round(last_s * log.agent_hz))
+    return {
+        "outcome": log.outcome,
+        "duration_s": len(log.rewards) / log.agent_hz,
+        "return": float(np.sum(log.rewards)),
+        "in_band_pct": 100.0 * float(in_band.mean()),
+        "in_band_last_min_pct": 100.0 * float(in_band[-last:].mean()),
+        "altitude_rms_ft": float(np.sqrt(np.mean(obs[:, 9] ** 2))),
+        "heading_rms_deg": float(np.sqrt(np.mean(obs[:, 10] ** 2))),
+        "max_bank_deg": float(np.max(np.abs(obs[:, 5]))),
+        "mean_abs_control_change": float(np.mean(np.abs(np.diff(actions, axis=0))))
+        if len(actions) > 1
+        else 0.0,
+    }

@@ -1,0 +1,328 @@
+"""What the C172 is asked to do: targets, initial conditions, weather, reward and limits.
+
+Every task is one frozen :class:`C172Task` built from small typed dataclasses. Named presets live
+in :data:`TASKS`; :func:`make_task` takes a preset (or a task) and overrides, nested as plain
+dicts, so the same call serves Python users, ``gymnasium.make`` keyword arguments and, later, JSON
+options arriving over the bus::
+
+    make_task("hold", weather={"turbulence": "moderate", "wind_speed_kts": 15})
+
+Bad input (an unknown key, a wrong type, NaN or a value out of range) raises ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal, get_args
+
+Turbulence = Literal["none", "light", "moderate", "severe"]
+TURBULENCE_LEVELS: tuple[str, ...] = get_args(Turbulence)
+
+
+def _check_numbers(obj: Any) -> None:
+    """Reject non-numeric or non-finite values in every float/int/tuple field of a dataclass."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        values = value if isinstance(value, tuple) else (value,)
+        if f.type in ("bool", "str", "Turbulence") or dataclasses.is_dataclass(value):
+            continue
+        if value is None:
+            continue
+        for v in values:
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise ValueError(
+                    f"{type(obj).__name__}.{f.name} must be finite numbers, got {value!r}"
+                )
+
+
+def _check_range(obj: Any, name: str, low: float, high: float) -> None:
+    value = getattr(obj, name)
+    for v in value if isinstance(value, tuple) else (value,):
+        if not low <= v <= high:
+            raise ValueError(
+                f"{type(obj).__name__}.{name} must lie in [{low}, {high}], got {value!r}"
+            )
+
+
+def _check_interval(obj: Any, name: str, low: float, high: float) -> None:
+    value = getattr(obj, name)
+    if len(value) != 2 or value[0] > value[1]:
+        raise ValueError(f"{type(obj).__name__}.{name} must be a (min, max) pair, got {value!r}")
+    _check_range(obj, name, low, high)
+
+
+@dataclass(frozen=True)
+class Target:
+    """The commanded heading (degrees true) and altitude (feet above mean sea level)."""
+
+    heading_deg: float = 164.0
+    altitude_ft: float = 6000.0
+
+    def __post_init__(self) -> None:
+        _check_numbers(self)
+        _check_range(self, "heading_deg", 0.0, 360.0)
+        _check_range(self, "altitude_ft", 0.0, 20_000.0)
+
+
+@dataclass(frozen=True)
+class Bands:
+    """Tolerances for "on target": the seed paper's +-15 deg heading and +-10 ft altitude."""
+
+    heading_deg: float = 15.0
+    altitude_ft: float = 10.0
+
+    def __post_init__(self) -> None:
+        _check_numbers(self)
+        _check_range(self, "heading_deg", 0.0, 180.0)
+        _check_range(self, "altitude_ft", 0.0, 10_000.0)
+
+
+@dataclass(frozen=True)
+class InitialConditions:
+    """Where an episode starts, relative to the first target, with seeded uniform jitter.
+
+    Each ``*_jitter`` value ``j`` draws uniformly from ``[-j, +j]`` around its base. The flight
+    path starts level: the air-relative velocity is horizontal along the heading, so the initial
+    angle of attack equals the initial pitch. ``trim=True`` runs JSBSim's full trim after the
+    reset and moves the trimmed stick positions onto the trim tabs, so zero stick holds trimmed
+    flight; the trimmed throttle is reported in ``info["trim_throttle"]`` (action units).
+    """
+
+    altitude_offset_ft: float = 0.0
+    altitude_jitter_ft: float = 0.0
+    heading_offset_deg: float = 0.0
+    heading_jitter_deg: float = 0.0
+    airspeed_kcas: float = 100.0
+    airspeed_jitter_kts: float = 0.0
+    roll_deg: float = 0.0
+    roll_jitter_deg: float = 0.0
+    pitch_deg: float = 2.0
+    pitch_jitter_deg: float = 0.0
+    latitude_deg: float = 47.4498
+    longitude_deg: float = -122.3118
+    trim: bool = False
+
+    def __post_init__(self) -> None:
+        _check_numbers(self)
+        _check_range(self, "airspeed_kcas", 50.0, 160.0)
+        _check_range(self, "airspeed_jitter_kts", 0.0, 40.0)
+        _check_range(self, "roll_deg", -60.0, 60.0)
+        _check_range(self, "pitch_deg", -20.0, 20.0)
+        _check_range(self, "roll_jitter_deg", 0.0, 30.0)
+        _check_range(self, "pitch_jitter_deg", 0.0, 10.0)
+        _check_range(self, "latitude_deg", -89.0, 89.0)
+        _check_range(self, "longitude_deg", -180.0, 180.0)
+        if not isinstance(self.trim, bool):
+            raise ValueError(f"InitialConditions.trim must be a bool, got {self.trim!r}")
+
+
+@dataclass(frozen=True)
+class TargetSteps:
+    """New targets commanded during an episode, ``count`` of them, roughly evenly spaced.
+
+    Change ``k`` (0-based) comes at ``(k + 1 + u) * T / (count + 1)`` seconds with
+    ``u ~ U(-0.25, 0.25)`` and episode length ``T``. Each change turns the heading by a random
+    amount in ``heading_change_deg`` (random sign) and moves the altitude by a random amount in
+    ``altitude_change_ft`` (random sign, reversed where it would leave ``altitude_limits_ft``).
+    """
+
+    count: int = 0
+    heading_change_deg: tuple[float, float] = (10.0, 180.0)
+    altitude_change_ft: tuple[float, float] = (200.0, 2000.0)
+    altitude_limits_ft: tuple[float, float] = (2000.0, 12_000.0)
+
+    def __post_init__(self) -> None:
+        _check_numbers(self)
+        if isinstance(self.count, bool) or not isinstance(self.count, int) or self.count < 0:
+            raise ValueError(f"TargetSteps.count must be an int >= 0, got {self.count!r}")
+        _check_interval(self, "heading_change_deg", 0.0, 180.0)
+        _check_interval(self, "altitude_change_ft", 0.0, 10_000.0)
+        _check_interval(self, "altitude_limits_ft", 500.0, 20_000.0)
+
+
+@dataclass(frozen=True)
+class Weather:
+    """Steady wind plus JSBSim's MIL-F-8785C / MIL-HDBK-1797 ("Milspec") turbulence."""
+
+    wind_speed_kts: float = 0.0
+    wind_from_deg: float = 270.0
+    turbulence: Turbulence = "none"
+
+    def __post_init__(self) -> None:
+        _check_numbers(self)
+        _check_range(self, "wind_speed_kts", 0.0, 60.0)
+        _check_range(self, "wind_from_deg", 0.0, 360.0)
+        if self.turbulence not in TURBULENCE_LEVELS:
+            raise ValueError(
+                f"Weather.turbulence must be one of {TURBULENCE_LEVELS}, got {self.turbulence!r}"
+            )
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Weights and scales of the bounded per-step reward (see :func:`reward`)."""
+
+    altitude_weight: float = 0.5
+    heading_weight: float = 0.5
+    altitude_scale_ft: float = 100.0
+    heading_scale_deg: float = 20.0
+    failure_reward: float = -1.0
+
+    def __post_init__(self) -> None:
+        _check_numbers(self)
+        _check_range(self, "altitude_weight", 0.0, 1.0)
+        _check_range(self, "heading_weight", 0.0, 1.0)
+        if self.altitude_weight + self.heading_weight > 1.0:
+            raise ValueError("RewardConfig weights must sum to at most 1")
+        _check_range(self, "altitude_scale_ft", 1e-3, 1e5)
+        _check_range(self, "heading_scale_deg", 1e-3, 180.0)
+        _check_range(self, "failure_reward", -1.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Limits:
+    """When an episode fails: below the floor, on the ground, or beyond the attitude limits."""
+
+    floor_agl_ft: float = 100.0
+    max_roll_deg: float = 90.0
+    max_pitch_deg: float = 45.0
+
+    def __post_init__(self) -> None:
+        _check_numbers(self)
+        _check_range(self, "floor_agl_ft", 0.0, 10_000.0)
+        _check_range(self, "max_roll_deg", 10.0, 180.0)
+        _check_range(self, "max_pitch_deg", 10.0, 90.0)
+
+
+@dataclass(frozen=True)
+class C172Task:
+    """A whole C172 task. ``episode_s`` is a time limit: reaching it truncates, never terminates."""
+
+    target: Target = field(default_factory=Target)
+    bands: Bands = field(default_factory=Bands)
+    initial: InitialConditions = field(default_factory=InitialConditions)
+    target_steps: TargetSteps = field(default_factory=TargetSteps)
+    weather: Weather = field(default_factory=Weather)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    limits: Limits = field(default_factory=Limits)
+    episode_s: float = 300.0
+    agent_hz: float = 10.0
+    sim_hz: float = 120.0
+
+    def __post_init__(self) -> None:
+        _check_numbers(self)
+        _check_range(self, "episode_s", 0.1, 86_400.0)
+        _check_range(self, "agent_hz", 0.1, 1000.0)
+        _check_range(self, "sim_hz", 10.0, 2000.0)
+        ratio = self.sim_hz / self.agent_hz
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError(
+                f"sim_hz ({self.sim_hz}) must be a whole multiple of agent_hz ({self.agent_hz})"
+            )
+
+    @property
+    def substeps(self) -> int:
+        """JSBSim integration steps per agent step."""
+        return round(self.sim_hz / self.agent_hz)
+
+    @property
+    def max_steps(self) -> int:
+        """Agent steps before the time limit truncates the episode."""
+        return max(1, round(self.episode_s * self.agent_hz))
+
+
+TASKS: dict[str, C172Task] = {
+    # The seed paper's task: hold 164 deg / 6000 ft, from random offsets, calm air.
+    "hold": C172Task(
+        initial=InitialConditions(
+            altitude_jitter_ft=300.0,
+            heading_jitter_deg=45.0,
+            airspeed_jitter_kts=10.0,
+            roll_jitter_deg=5.0,
+            pitch_jitter_deg=2.0,
+        )
+    ),
+    # The same target from a clean, trimmed start on target.
+    "hold-trimmed": C172Task(initial=InitialConditions(pitch_deg=0.0, trim=True), episode_s=180.0),
+    # Eight commanded changes in ten minutes, calm air.
+    "steps": C172Task(
+        initial=InitialConditions(altitude_jitter_ft=300.0, heading_jitter_deg=45.0),
+        target_steps=TargetSteps(count=8),
+        episode_s=600.0,
+    ),
+    # The same in moderate turbulence with a 15 kt wind.
+    "steps-turbulent": C172Task(
+        initial=InitialConditions(altitude_jitter_ft=300.0, heading_jitter_deg=45.0),
+        target_steps=TargetSteps(count=8),
+        weather=Weather(wind_speed_kts=15.0, turbulence="moderate"),
+        episode_s=600.0,
+    ),
+}
+
+
+def replace_nested(obj: Any, overrides: Mapping[str, Any]) -> Any:
+    """Return a copy of dataclass ``obj`` with ``overrides`` applied, recursing into dicts.
+
+    A nested dataclass field takes either an instance or a dict of its own fields. Lists are
+    accepted where a tuple is expected (JSON has no tuples). Unknown keys raise ``ValueError``.
+    """
+    if not isinstance(overrides, Mapping):
+        raise ValueError(f"{type(obj).__name__} options must be a mapping, got {overrides!r}")
+    names = {f.name for f in dataclasses.fields(obj)}
+    changes: dict[str, Any] = {}
+    for key, value in overrides.items():
+        if key not in names:
+            raise ValueError(
+                f"unknown option {key!r} for {type(obj).__name__}; expected one of {sorted(names)}"
+            )
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current) and isinstance(value, Mapping):
+            value = replace_nested(current, value)
+        elif dataclasses.is_dataclass(current) and not isinstance(value, type(current)):
+            raise ValueError(
+                f"{type(obj).__name__}.{key} must be a {type(current).__name__} or a dict"
+            )
+        elif isinstance(current, tuple) and isinstance(value, list):
+            value = tuple(value)
+        changes[key] = value
+    try:
+        return dataclasses.replace(obj, **changes)
+    except TypeError as exc:  # e.g. comparing a str with a float inside a range check
+        raise ValueError(
+            f"invalid {type(obj).__name__} options {dict(overrides)!r}: {exc}"
+        ) from exc
+
+
+def make_task(task: str | C172Task = "hold", **overrides: Any) -> C172Task:
+    """A preset from :data:`TASKS` (or a given task) with nested ``overrides`` applied."""
+    if isinstance(task, str):
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r}; expected one of {sorted(TASKS)}")
+        task = TASKS[task]
+    elif not isinstance(task, C172Task):
+        raise ValueError(f"task must be a preset name or a C172Task, got {task!r}")
+    return replace_nested(task, overrides) if overrides else task
+
+
+def wrap_degrees(angle: float) -> float:
+    """Wrap an angle in degrees to [-180, 180)."""
+    return (angle + 180.0) % 360.0 - 180.0
+
+
+def reward(altitude_error_ft: float, heading_error_deg: float, config: RewardConfig) -> float:
+    """Bounded per-step reward for a flying (not failed) aircraft.
+
+    ``r = w_h * exp(-|e_h| / s_h) + w_psi * exp(-|e_psi| / s_psi)``
+
+    with altitude error ``e_h`` (ft), heading error ``e_psi`` (deg), weights ``w`` and scales
+    ``s`` from ``config``. Each term decays from its weight at zero error towards 0, so
+    ``0 <= r <= w_h + w_psi <= 1``: no unbounded logarithms, and a large error cannot swamp the
+    return. A failed step (crash, loss of control, non-finite state) instead earns
+    ``config.failure_reward`` in ``[-1, 0]``, so every step's reward lies in ``[-1, 1]``.
+    """
+    return config.altitude_weight * math.exp(
+        -abs(altitude_error_ft) / config.altitude_scale_ft
+    ) + config.heading_weight * math.exp(-abs(heading_error_deg) / config.heading_scale_deg)
