@@ -6,9 +6,10 @@ reset to the same initial conditions every 600 agent steps. They fly bit-identic
 (checked at the end), so JSBSim does the same work in both; the cost of a JSBSim step depends
 on the flight state, so anything less would compare different work. The bare loop is raw
 ``jsbsim.FGFDMExec`` calls through the same bound property nodes the env uses (the fastest access
-JSBSim's Python API has), with the control values mapped beforehand; the env is ``gymnasium.make("skybridge/C172-v0")`` with its default wrappers,
-taking numpy actions and returning numpy observations. Rounds alternate A/B so that machine
-noise hits both alike; the ratio is of the medians.
+JSBSim's Python API has), with the control values mapped beforehand; the env is
+``gymnasium.make("skybridge/C172-v0")`` with its default wrappers, taking numpy actions and
+returning numpy observations. Rounds alternate A/B so that machine noise hits both alike; the
+ratio is of the medians.
 
     python bench/env_throughput.py [--rounds 7] [--steps 6000]
 """
@@ -127,7 +128,8 @@ def main() -> None:
         raise SystemExit(f"the loops flew different trajectories:\n{bare_state}\n{env_state}")
     ratios = [e / b for e, b in zip(env, bare, strict=True)]
     print(
-        f"env_throughput: c172p, 120 Hz sim / 10 Hz agent, {args.rounds} rounds x {args.steps} steps"
+        f"env_throughput: c172p, 120 Hz sim / 10 Hz agent, "
+        f"{args.rounds} rounds x {args.steps} steps"
     )
     print(f"  bare JSBSim loop    : {statistics.median(bare):9.0f} agent steps/s (median)")
     print(f"  gymnasium.make env  : {statistics.median(env):9.0f} agent steps/s (median)")

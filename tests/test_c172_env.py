@@ -259,7 +259,7 @@ def test_bad_reset_options_raise_and_leave_the_episode_alone(make_env, options):
     env.reset(seed=0)
     env.step(CRUISE)
     before = env.telemetry()
-    with pytest.raises(ValueError, match="must|unknown|cannot"):
+    with pytest.raises(ValueError, match=r"must|unknown|cannot"):
         env.reset(seed=1, options=options)
     assert env.telemetry() == before
     env.step(CRUISE)  # the episode carries on
