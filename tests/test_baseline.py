@@ -1,0 +1,41 @@
+import pytest
+
+from sim.baseline import PIDAutopilot
+from sim.flight import fly_episode, summarize
+
+
+def test_pid_holds_the_seed_task_from_a_trimmed_start(make_env):
+    env = make_env("hold-trimmed")
+    summary = summarize(fly_episode(env, PIDAutopilot(), seed=0), last_s=60.0)
+    assert summary["outcome"] == "time_limit"
+    assert summary["duration_s"] == pytest.approx(180.0)
+    assert summary["in_band_last_min_pct"] >= 90.0
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_pid_recovers_from_random_offsets(make_env, seed):
+    env = make_env("hold", episode_s=180.0)  # +-300 ft, +-45 deg, +-10 kt, rolled and pitched
+    summary = summarize(fly_episode(env, PIDAutopilot(), seed=seed), last_s=60.0)
+    assert summary["outcome"] == "time_limit"
+    assert summary["in_band_last_min_pct"] >= 90.0
+
+
+def test_pid_follows_a_new_target(make_env):
+    env = make_env("hold-trimmed", episode_s=240.0)
+    pid = PIDAutopilot()
+    obs, _ = env.reset(seed=0)
+    env.set_target(heading_deg=254.0, altitude_ft=6300.0)
+    for _ in range(env.task.max_steps):
+        obs, _, terminated, truncated, _ = env.step(pid.act(obs))
+        if terminated or truncated:
+            break
+    assert not terminated
+    assert abs(obs[9]) < 10.0
+    assert abs(obs[10]) < 2.0
+
+
+def test_pid_is_deterministic_given_the_same_observations(make_env):
+    env = make_env("hold")
+    first = fly_episode(env, PIDAutopilot(), seed=3)
+    second = fly_episode(env, PIDAutopilot(), seed=3)
+    assert first.rewards == second.rewards

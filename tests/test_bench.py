@@ -1,0 +1,31 @@
+"""The bench scripts run (in short form); their figures are read by people, not asserted."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def bench(script: str, *args: str) -> str:
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / script), *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr
+    return result.stdout
+
+
+def test_env_throughput_bench_compares_identical_work():
+    out = bench("env_throughput.py", "--rounds", "1", "--steps", "1200")
+    assert "ratio env / bare" in out
+    assert "final states equal  : yes" in out
+
+
+def test_baseline_bench_runs_both_controllers():
+    out = bench("baseline.py", "--episodes", "1")
+    assert "pid (c172p)" in out
+    assert "c172x autopilot (c172x)" in out
