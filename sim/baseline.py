@@ -2,8 +2,9 @@
 
 Its structure and starting gains follow JSBSim's c172x autopilot (``aircraft/c172x/c172ap.xml``):
 
-* heading hold: heading error -> bank command (1 deg of bank per deg of error, capped), then a
-  PID on the bank error -> aileron (c172x: kp 6, ki 0.13, kd 6 per radian);
+* heading hold: heading error -> bank command (1 deg of bank per deg of error, capped, through
+  c172x's first-order lag with c1 = 0.5 /s), then a PID on the bank error -> aileron (c172x:
+  kp 6, ki 0.13, kd 6 per radian);
 * altitude hold: altitude error -> vertical-speed command (c172x: about 0.09 /s, capped), then
   vertical-speed error -> pitch command -> elevator. The c172x loop goes straight from
   vertical-speed error to elevator; the pitch loop in between damps the phugoid on c172p;
@@ -33,6 +34,7 @@ class PIDGains:
 
     bank_per_heading_error: float = 1.0  # deg of bank per deg of heading error (c172x)
     max_bank_deg: float = 25.0
+    bank_lag_per_s: float = 0.5  # c172x's ap/hdg-roll-err-c1
     roll_kp: float = 0.04
     roll_ki: float = 0.004
     roll_kd: float = 0.02
@@ -80,6 +82,7 @@ class PIDAutopilot:
         self._elevator_i = _PI(g.elevator_ki, 0.5, self.dt)
         self._throttle_i = _PI(g.throttle_ki, 0.5, self.dt)
         self._speed_fps: float | None = None
+        self._bank_cmd: float | None = None
 
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """The action for one observation (``deterministic`` is accepted for interface parity)."""
@@ -94,8 +97,13 @@ class PIDAutopilot:
         )
         altitude_error, heading_error = o[_IDX["altitude_error"]], o[_IDX["heading_error"]]
 
-        bank_cmd = _clip(g.bank_per_heading_error * heading_error, g.max_bank_deg)
-        bank_error = bank_cmd - roll
+        bank_target = _clip(g.bank_per_heading_error * heading_error, g.max_bank_deg)
+        if self._bank_cmd is None:
+            self._bank_cmd = roll
+        self._bank_cmd += (bank_target - self._bank_cmd) * (
+            1.0 - math.exp(-g.bank_lag_per_s * self.dt)
+        )
+        bank_error = self._bank_cmd - roll
         aileron = g.roll_kp * bank_error + self._roll_i(bank_error) - g.roll_kd * p
 
         climb_cmd = _clip(g.climb_per_altitude_error * altitude_error, g.max_climb_fps)

@@ -115,8 +115,10 @@ def action_to_controls(action: Any) -> tuple[float, float, float, float]:
     if action.shape != (4,):
         raise ValueError(f"action must have shape (4,), got shape {action.shape}")
     ail, ele, rud, thr = action.tolist()
-    if not math.isfinite(ail + ele + rud + thr):
-        raise ValueError(f"action must be finite, got {action.tolist()}")
+    if not (
+        math.isfinite(ail) and math.isfinite(ele) and math.isfinite(rud) and math.isfinite(thr)
+    ):
+        raise ValueError(f"action must be finite, got {[ail, ele, rud, thr]}")
     ail = min(max(ail, -1.0), 1.0)
     ele = min(max(ele, -1.0), 1.0)
     rud = min(max(rud, -1.0), 1.0)
@@ -225,11 +227,12 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
             run()
         self._steps += 1
 
-        info = self._target_info()
-        if self._schedule and self._schedule[0][0] == self._steps:
-            self._target = self._schedule.pop(0)[1]
+        if self._schedule and self._schedule[0][0] <= self._steps:
+            while self._schedule and self._schedule[0][0] <= self._steps:
+                self._target = self._schedule.pop(0)[1]
+            info = {**self._target_info(), "target_changed": True}
+        else:
             info = self._target_info()
-            info["target_changed"] = True
         state = self._read_state()
 
         failure = self._failure(state)

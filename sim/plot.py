@@ -21,7 +21,7 @@ def plot_flight(log: FlightLog, path: str | Path, title: str = "") -> Path:
     t = log.time_s
     obs = np.asarray(log.observations, dtype=np.float64)
     targets = np.asarray(log.targets, dtype=np.float64)
-    heading = (targets[:, 0] - obs[:, 10]) % 360.0
+    heading = _break_at_wraps((targets[:, 0] - obs[:, 10]) % 360.0)
 
     fig, (ax_alt, ax_hdg, ax_ctl) = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
     ax_alt.plot(t, obs[:, 3], label="altitude")
@@ -29,7 +29,7 @@ def plot_flight(log: FlightLog, path: str | Path, title: str = "") -> Path:
     ax_alt.set_ylabel("altitude [ft MSL]")
     ax_alt.legend(loc="best")
     ax_hdg.plot(t, heading, label="heading")
-    ax_hdg.plot(t, targets[:, 0], "--", label="target")
+    ax_hdg.plot(t, _break_at_wraps(targets[:, 0]), "--", label="target")
     ax_hdg.set_ylabel("true heading [deg]")
     ax_hdg.legend(loc="best")
     actions = np.asarray(log.actions, dtype=np.float64)
@@ -44,3 +44,10 @@ def plot_flight(log: FlightLog, path: str | Path, title: str = "") -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def _break_at_wraps(heading_deg: np.ndarray) -> np.ndarray:
+    """NaN where the heading wraps through north, so no line is drawn across the whole plot."""
+    heading = heading_deg.astype(np.float64)
+    heading[1:][np.abs(np.diff(heading)) > 180.0] = np.nan
+    return heading

@@ -22,25 +22,12 @@ Turbulence = Literal["none", "light", "moderate", "severe"]
 TURBULENCE_LEVELS: tuple[str, ...] = get_args(Turbulence)
 
 
-def _check_numbers(obj: Any) -> None:
-    """Reject non-numeric or non-finite values in every float/int/tuple field of a dataclass."""
-    for f in dataclasses.fields(obj):
-        value = getattr(obj, f.name)
-        values = value if isinstance(value, tuple) else (value,)
-        if f.type in ("bool", "str", "Turbulence") or dataclasses.is_dataclass(value):
-            continue
-        if value is None:
-            continue
-        for v in values:
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                raise ValueError(
-                    f"{type(obj).__name__}.{f.name} must be finite numbers, got {value!r}"
-                )
-
-
 def _check_range(obj: Any, name: str, low: float, high: float) -> None:
+    """Require field ``name`` (a number, or a tuple of numbers) to be finite and in [low, high]."""
     value = getattr(obj, name)
     for v in value if isinstance(value, tuple) else (value,):
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise ValueError(f"{type(obj).__name__}.{name} must be finite numbers, got {value!r}")
         if not low <= v <= high:
             raise ValueError(
                 f"{type(obj).__name__}.{name} must lie in [{low}, {high}], got {value!r}"
@@ -48,10 +35,13 @@ def _check_range(obj: Any, name: str, low: float, high: float) -> None:
 
 
 def _check_interval(obj: Any, name: str, low: float, high: float) -> None:
+    """Require field ``name`` to be a ``(min, max)`` pair inside [low, high]."""
     value = getattr(obj, name)
-    if len(value) != 2 or value[0] > value[1]:
+    if not isinstance(value, tuple) or len(value) != 2:
         raise ValueError(f"{type(obj).__name__}.{name} must be a (min, max) pair, got {value!r}")
     _check_range(obj, name, low, high)
+    if value[0] > value[1]:
+        raise ValueError(f"{type(obj).__name__}.{name} must be a (min, max) pair, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -62,7 +52,6 @@ class Target:
     altitude_ft: float = 6000.0
 
     def __post_init__(self) -> None:
-        _check_numbers(self)
         _check_range(self, "heading_deg", 0.0, 360.0)
         _check_range(self, "altitude_ft", 0.0, 20_000.0)
 
@@ -75,7 +64,6 @@ class Bands:
     altitude_ft: float = 10.0
 
     def __post_init__(self) -> None:
-        _check_numbers(self)
         _check_range(self, "heading_deg", 0.0, 180.0)
         _check_range(self, "altitude_ft", 0.0, 10_000.0)
 
@@ -106,7 +94,10 @@ class InitialConditions:
     trim: bool = False
 
     def __post_init__(self) -> None:
-        _check_numbers(self)
+        _check_range(self, "altitude_offset_ft", -5000.0, 5000.0)
+        _check_range(self, "altitude_jitter_ft", 0.0, 5000.0)
+        _check_range(self, "heading_offset_deg", -180.0, 180.0)
+        _check_range(self, "heading_jitter_deg", 0.0, 180.0)
         _check_range(self, "airspeed_kcas", 50.0, 160.0)
         _check_range(self, "airspeed_jitter_kts", 0.0, 40.0)
         _check_range(self, "roll_deg", -60.0, 60.0)
@@ -132,12 +123,12 @@ class TargetSteps:
     count: int = 0
     heading_change_deg: tuple[float, float] = (10.0, 180.0)
     altitude_change_ft: tuple[float, float] = (200.0, 2000.0)
-    altitude_limits_ft: tuple[float, float] = (2000.0, 12_000.0)
+    altitude_limits_ft: tuple[float, float] = (3000.0, 9000.0)
 
     def __post_init__(self) -> None:
-        _check_numbers(self)
-        if isinstance(self.count, bool) or not isinstance(self.count, int) or self.count < 0:
-            raise ValueError(f"TargetSteps.count must be an int >= 0, got {self.count!r}")
+        if isinstance(self.count, bool) or not isinstance(self.count, int):
+            raise ValueError(f"TargetSteps.count must be an int, got {self.count!r}")
+        _check_range(self, "count", 0, 1000)
         _check_interval(self, "heading_change_deg", 0.0, 180.0)
         _check_interval(self, "altitude_change_ft", 0.0, 10_000.0)
         _check_interval(self, "altitude_limits_ft", 500.0, 20_000.0)
@@ -152,7 +143,6 @@ class Weather:
     turbulence: Turbulence = "none"
 
     def __post_init__(self) -> None:
-        _check_numbers(self)
         _check_range(self, "wind_speed_kts", 0.0, 60.0)
         _check_range(self, "wind_from_deg", 0.0, 360.0)
         if self.turbulence not in TURBULENCE_LEVELS:
@@ -172,7 +162,6 @@ class RewardConfig:
     failure_reward: float = -1.0
 
     def __post_init__(self) -> None:
-        _check_numbers(self)
         _check_range(self, "altitude_weight", 0.0, 1.0)
         _check_range(self, "heading_weight", 0.0, 1.0)
         if self.altitude_weight + self.heading_weight > 1.0:
@@ -191,7 +180,6 @@ class Limits:
     max_pitch_deg: float = 45.0
 
     def __post_init__(self) -> None:
-        _check_numbers(self)
         _check_range(self, "floor_agl_ft", 0.0, 10_000.0)
         _check_range(self, "max_roll_deg", 10.0, 180.0)
         _check_range(self, "max_pitch_deg", 10.0, 90.0)
@@ -213,7 +201,6 @@ class C172Task:
     sim_hz: float = 120.0
 
     def __post_init__(self) -> None:
-        _check_numbers(self)
         _check_range(self, "episode_s", 0.1, 86_400.0)
         _check_range(self, "agent_hz", 0.1, 1000.0)
         _check_range(self, "sim_hz", 10.0, 2000.0)

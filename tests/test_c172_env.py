@@ -4,11 +4,21 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import sim
-from sim.c172 import ACTION_FIELDS, OBSERVATION_FIELDS, action_to_controls
+from sim.c172 import ACTION_FIELDS, OBSERVATION_FIELDS, C172Env, action_to_controls
 
 CRUISE = np.array([0.0, 0.0, 0.0, 0.5], dtype=np.float32)
+
+
+@pytest.fixture(scope="module")
+def shared_env():
+    """One env for property tests, which run many examples (each test resets it)."""
+    env = C172Env("hold")
+    yield env
+    env.close()
 
 
 def rollout(env, seed, actions, options=None):
@@ -67,8 +77,9 @@ def test_zero_controls_for_60_seconds_stay_finite(make_env):
         limits={"floor_agl_ft": 0.0, "max_roll_deg": 180.0, "max_pitch_deg": 90.0},
     )
     trajectory = rollout(env, 3, np.zeros((600, 4), dtype=np.float32))
+    assert len(trajectory) == 601
     assert np.isfinite(trajectory).all()
-    assert env.telemetry()["time_s"] == pytest.approx(60.0, abs=1e-6) or len(trajectory) < 601
+    assert env.telemetry()["time_s"] == pytest.approx(60.0, abs=1e-6)
 
 
 def test_nose_down_dive_crashes_with_reason(make_env):
@@ -139,6 +150,7 @@ def test_bad_actions_raise_and_leave_the_sim_untouched(make_env, bad_action):
 
 def test_out_of_range_actions_are_clipped():
     assert action_to_controls([5.0, -5.0, 2.0, -3.0]) == (1.0, 1.0, -1.0, 0.0)
+    assert action_to_controls([1e308, 1e308, 0.0, 0.0]) == (1.0, -1.0, -0.0, 0.5)
     assert action_to_controls([0.0, 0.5, -0.5, 1.0]) == (0.0, -0.5, 0.5, 1.0)
 
 
@@ -183,11 +195,24 @@ def test_target_steps_command_new_targets_during_the_episode(make_env):
             break
     assert len(changes) == 3
     previous = (env.task.target.heading_deg, env.task.target.altitude_ft)
+    limits = env.task.target_steps.altitude_limits_ft
     for _, heading, altitude in changes:
         turn = abs(((heading - previous[0] + 180.0) % 360.0) - 180.0)
         assert 10.0 - 1e-9 <= turn <= 180.0
-        assert abs(altitude - previous[1]) >= 200.0 - 1e-9 or altitude in (2000.0, 12000.0)
+        assert abs(altitude - previous[1]) >= 200.0 - 1e-9 or altitude in limits
+        assert limits[0] <= altitude <= limits[1]
         previous = (heading, altitude)
+
+
+def test_more_target_steps_than_agent_steps_still_all_arrive(make_env):
+    env = make_env("steps", episode_s=1.0, target_steps={"count": 30})
+    env.reset(seed=0)
+    changed = 0
+    for _ in range(env.task.max_steps):
+        *_, info = env.step(CRUISE)
+        changed += bool(info.get("target_changed"))
+    assert env._schedule == []
+    assert 1 <= changed <= 10
 
 
 def test_initial_conditions_are_randomised_within_their_bounds(make_env):
@@ -271,3 +296,36 @@ def test_reset_options_apply_to_one_episode_only(make_env):
     assert info["target_altitude_ft"] == 4000.0
     _, info = env.reset(seed=0)
     assert info["target_altitude_ft"] == 6000.0
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.lists(st.floats(width=32), min_size=4, max_size=4), min_size=1, max_size=30))
+def test_any_action_sequence_either_raises_or_flies_on(shared_env, action_rows):
+    env = shared_env
+    env.reset(seed=0)
+    for row in action_rows:
+        action = np.array(row, dtype=np.float32)
+        if not np.isfinite(action).all():
+            before = env.telemetry()
+            with pytest.raises(ValueError, match="finite"):
+                env.step(action)
+            assert env.telemetry() == before
+            continue
+        obs, step_reward, terminated, truncated, info = env.step(action)
+        assert env.observation_space.contains(obs) or terminated
+        assert -1.0 <= step_reward <= 1.0
+        if terminated or truncated:
+            assert "termination_reason" in info or "truncation_reason" in info
+            break
+
+
+def test_make_vec_steps_a_batch_with_autoreset():
+    envs = gym.make_vec(sim.C172_ENV_ID, num_envs=2, episode_s=1.0)
+    obs, _ = envs.reset(seed=[0, 1])
+    assert obs.shape == (2, 11)
+    assert not np.array_equal(obs[0], obs[1])
+    for _ in range(10):
+        obs, _, terminated, truncated, _ = envs.step(np.tile(CRUISE, (2, 1)))
+    assert truncated.all()
+    assert not terminated.any()
+    envs.close()
