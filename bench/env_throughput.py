@@ -9,9 +9,9 @@ on the flight state, so anything less would compare different work. The bare loo
 JSBSim's Python API has), with the control values mapped beforehand; the env is
 ``gymnasium.make("skybridge/C172-v0")`` with its default wrappers, taking numpy actions and
 returning numpy observations. Rounds alternate A/B so that machine noise hits both alike; the
-ratio is of the medians.
+ratio quoted is the median of the per-round ratios, with their quartiles.
 
-    python bench/env_throughput.py [--rounds 7] [--steps 6000]
+    python bench/env_throughput.py [--rounds 15] [--steps 3000]
 """
 
 from __future__ import annotations
@@ -111,8 +111,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--rounds", type=int, default=7)
-    parser.add_argument("--steps", type=int, default=6000, help="agent steps per loop per round")
+    parser.add_argument("--rounds", type=int, default=15)
+    parser.add_argument("--steps", type=int, default=3000, help="agent steps per loop per round")
     args = parser.parse_args()
     action_array = actions(args.steps)
     control_rows = [list(action_to_controls(row)) for row in action_array]  # what the env writes
@@ -133,8 +133,11 @@ def main() -> None:
     )
     print(f"  bare JSBSim loop    : {statistics.median(bare):9.0f} agent steps/s (median)")
     print(f"  gymnasium.make env  : {statistics.median(env):9.0f} agent steps/s (median)")
-    print(f"  ratio env / bare    : {statistics.median(env) / statistics.median(bare):9.3f}")
-    print("  per-round ratios    : " + " ".join(f"{r:.3f}" for r in ratios))
+    quartiles = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else ratios * 3
+    print(
+        f"  ratio env / bare    : {statistics.median(ratios):9.3f} "
+        f"(median of {len(ratios)} rounds; quartiles {quartiles[0]:.3f} .. {quartiles[2]:.3f})"
+    )
     print("  final states equal  : yes (same JSBSim work in both loops)")
 
 

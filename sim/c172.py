@@ -203,9 +203,10 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
         )
         info: dict[str, Any] = {}
         if ic.trim:
-            self.sim["fcs/throttle-cmd-norm"] = 0.7
+            self.sim["fcs/throttle-cmd-norm"] = 0.7  # the trim's starting guess
             info["trimmed"] = self.sim.trim()
-            info["trim_throttle"] = 2.0 * self.sim["fcs/throttle-cmd-norm"] - 1.0
+            if info["trimmed"]:
+                info["trim_throttle"] = 2.0 * self.sim["fcs/throttle-cmd-norm"] - 1.0
         self._target = target
         self._schedule = self._target_schedule(rng)
         self._steps = 0

@@ -76,7 +76,8 @@ class InitialConditions:
     path starts level: the air-relative velocity is horizontal along the heading, so the initial
     angle of attack equals the initial pitch. ``trim=True`` runs JSBSim's full trim after the
     reset and moves the trimmed stick positions onto the trim tabs, so zero stick holds trimmed
-    flight; the trimmed throttle is reported in ``info["trim_throttle"]`` (action units).
+    flight. ``info["trimmed"]`` says whether the trim converged and, if it did,
+    ``info["trim_throttle"]`` holds the trimmed throttle in action units.
     """
 
     altitude_offset_ft: float = 0.0

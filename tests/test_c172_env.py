@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 import sim
 from sim.c172 import ACTION_FIELDS, OBSERVATION_FIELDS, C172Env, action_to_controls
+from sim.tasks import TASKS
 
 CRUISE = np.array([0.0, 0.0, 0.0, 0.5], dtype=np.float32)
 
@@ -32,8 +33,9 @@ def rollout(env, seed, actions, options=None):
     return np.array(trajectory)
 
 
-def test_registered_env_passes_gymnasium_check_env():
-    env = gym.make(sim.C172_ENV_ID, task="steps-turbulent")
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_registered_env_passes_gymnasium_check_env(task):
+    env = gym.make(sim.C172_ENV_ID, task=task)
     check_env(env.unwrapped)
     assert env.observation_space.shape == (len(OBSERVATION_FIELDS),) == (11,)
     assert env.action_space.shape == (len(ACTION_FIELDS),) == (4,)
@@ -242,6 +244,20 @@ def test_trimmed_start_reports_trim(make_env):
     _, info = env.reset(seed=0)
     assert info["trimmed"] is True
     assert -1.0 < info["trim_throttle"] < 1.0
+
+
+def test_failed_trim_is_reported_quietly(make_env, capfd):
+    env = make_env(
+        "hold",
+        target={"altitude_ft": 19000.0},
+        initial={"airspeed_kcas": 50.0, "pitch_deg": -20.0, "roll_deg": 60.0, "trim": True},
+    )
+    obs, info = env.reset(seed=0)
+    assert info["trimmed"] is False
+    assert "trim_throttle" not in info
+    assert np.isfinite(obs).all()
+    out, _ = capfd.readouterr()
+    assert out == ""
 
 
 def test_telemetry_has_the_full_record(make_env):
