@@ -69,6 +69,15 @@ OBSERVATION_FIELDS: tuple[str, ...] = (
 )
 ACTION_FIELDS: tuple[str, ...] = ("aileron", "elevator", "rudder", "throttle")
 AIRCRAFT: tuple[str, ...] = ("c172p", "c172x")
+POSE_FIELDS: tuple[str, ...] = (
+    "latitude_deg",
+    "longitude_deg",
+    "altitude_ft",
+    "heading_deg",
+    "pitch_deg",
+    "roll_deg",
+    "airspeed_kcas",
+)
 
 # JSBSim properties behind the controls (in ACTION_FIELDS order) and the observation.
 CONTROL_PROPERTIES: tuple[str, ...] = (
@@ -274,6 +283,46 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
                 for k, v in (("heading_deg", heading_deg), ("altitude_ft", altitude_ft))
                 if v is not None
             },
+        )
+
+    def set_pose(self, **pose: float) -> None:
+        """Place the aircraft, as X-Plane Connect's POSI: the given fields change, others stay.
+
+        Fields: ``latitude_deg``, ``longitude_deg``, ``altitude_ft``, ``heading_deg``,
+        ``pitch_deg``, ``roll_deg``, ``airspeed_kcas``. The flight re-initialises at the new
+        pose (level air-relative flight path, the episode's weather); the episode, its step
+        count and its target carry on. Bad fields or values raise ``ValueError`` untouched.
+        """
+        unknown = set(pose) - set(POSE_FIELDS)
+        if unknown:
+            raise ValueError(f"unknown pose fields {sorted(unknown)}; expected {POSE_FIELDS}")
+        for name, value in pose.items():
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, int | float)
+                or not math.isfinite(value)
+            ):
+                raise ValueError(f"pose field {name} must be a finite number, got {value!r}")
+        now = self.telemetry()
+        current = {
+            "latitude_deg": now["latitude_deg"],
+            "longitude_deg": now["longitude_deg"],
+            "altitude_ft": now["altitude_ft"],
+            "heading_deg": now["heading_true_deg"] % 360.0,
+            "pitch_deg": now["pitch_deg"],
+            "roll_deg": now["roll_deg"],
+            "airspeed_kcas": now["airspeed_kcas"],
+        }
+        weather = self._episode.weather
+        state = InitialState(
+            **{**current, **{k: float(v) for k, v in pose.items()}},
+            wind_speed_kts=weather.wind_speed_kts,
+            wind_from_deg=weather.wind_from_deg,
+        )
+        self.sim.reset(
+            state,
+            random_seed=int(self.np_random.integers(0, 2**31 - 1)),
+            turbulence=weather.turbulence,
         )
 
     def telemetry(self) -> dict[str, float | bool]:

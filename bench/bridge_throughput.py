@@ -1,0 +1,141 @@
+"""Bridged vector env against the local vector env, side by side, for N = 1, 4, 16, 64.
+
+The local env is ``gymnasium.make_vec("skybridge/C172-v0", N)`` (synchronous, in this
+process). The bridged env is ``RemoteVectorEnv`` talking over TCP loopback to ``skybridge
+bridge`` processes through an embedded router in this process. Both fly the same seeded
+episodes with the same actions; rounds alternate local / bridged and the ratio quoted is the
+median of the per-round ratios. Also measured: one vector env spanning two bridge processes
+(each hosting N/2), which lets the two cores step in parallel: what the bus can gain.
+
+    python bench/bridge_throughput.py [--sizes 1 4 16 64] [--rounds 5] [--seconds 1.5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import time
+from contextlib import ExitStack
+
+import gymnasium as gym
+import numpy as np
+
+import sim
+from bridge.client import RemoteVectorEnv
+from bridge.session import open_session
+
+ROUTER = "tcp/127.0.0.1:17517"
+
+
+def start_bridge(name: str, count: int) -> subprocess.Popen:
+    command = [
+        sys.executable,
+        "-m",
+        "sim.cli",
+        "bridge",
+        "--count",
+        str(count),
+        "--name",
+        name,
+        "--connect",
+        ROUTER,
+    ]
+    return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def run(
+    env: gym.vector.VectorEnv, actions: np.ndarray, seconds: float
+) -> tuple[float, list[float]]:
+    """Vector steps per second over about ``seconds``, and every step's latency."""
+    env.reset(seed=0)
+    latencies = []
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        for action in actions:
+            t = time.perf_counter()
+            env.step(action)
+            latencies.append(time.perf_counter() - t)
+    return len(latencies) / (time.perf_counter() - start), latencies
+
+
+def compare(make_remote, n: int, rounds: int, seconds: float) -> dict[str, float]:
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-0.05, 0.05, size=(50, n, 4)).astype(np.float32)
+    actions[..., 3] += 0.5
+    local = gym.make_vec(sim.C172_ENV_ID, num_envs=n, vectorization_mode="sync")
+    remote = make_remote(n)
+    ratios, local_rates, remote_rates, latencies = [], [], [], []
+    for _ in range(rounds):
+        local_rate, _ = run(local, actions, seconds)
+        remote_rate, lat = run(remote, actions, seconds)
+        ratios.append(remote_rate / local_rate)
+        local_rates.append(local_rate)
+        remote_rates.append(remote_rate)
+        latencies += lat
+    local.close()
+    remote.close()
+    return {
+        "local": statistics.median(local_rates) * n,
+        "remote": statistics.median(remote_rates) * n,
+        "ratio": statistics.median(ratios),
+        "p50_ms": float(np.percentile(latencies, 50) * 1e3),
+        "p99_ms": float(np.percentile(latencies, 99) * 1e3),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 4, 16, 64])
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--seconds", type=float, default=1.5, help="per loop per round")
+    args = parser.parse_args()
+    biggest = max(args.sizes)
+    with ExitStack() as stack:
+        router = open_session("router", connect=[], listen=[ROUTER])
+        stack.callback(router.close)
+        bridges = [start_bridge("bench-a", biggest), start_bridge("bench-b", max(1, biggest // 2))]
+        for process in bridges:
+            stack.callback(process.wait, 10)
+            stack.callback(process.terminate)
+
+        def one_bridge(n: int) -> RemoteVectorEnv:
+            return RemoteVectorEnv(
+                "c172", n, connect=[ROUTER], bridges=["bench-a"], discover_timeout=30
+            )
+
+        def two_bridges(n: int) -> RemoteVectorEnv:  # half on each: the two step in parallel
+            return RemoteVectorEnv(
+                "c172", n, connect=[ROUTER], bridges=["bench-a", "bench-b"], discover_timeout=30
+            )
+
+        print(
+            f"bridge_throughput: c172p at 10 Hz agent / 120 Hz sim, {args.rounds} rounds x "
+            f"{args.seconds} s per loop, TCP loopback, {os.cpu_count()} cores"
+        )
+        header = (
+            "N",
+            "setup",
+            "local env-steps/s",
+            "bridged env-steps/s",
+            "ratio",
+            "p50 ms",
+            "p99 ms",
+        )
+        print("{:>4} {:<22} {:>18} {:>20} {:>6} {:>7} {:>7}".format(*header))
+        setups = [(n, "one bridge process", one_bridge) for n in args.sizes]
+        setups += [(n, "two bridge processes", two_bridges) for n in args.sizes if n >= 2]
+        for n, setup, make_remote in setups:
+            r = compare(make_remote, n, args.rounds, args.seconds)
+            print(
+                f"{n:>4} {setup:<22} {r['local']:>18.0f} {r['remote']:>20.0f} {r['ratio']:>6.2f} "
+                f"{r['p50_ms']:>7.2f} {r['p99_ms']:>7.2f}"
+            )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,149 @@
+"""``skybridge router`` and ``skybridge bridge``: the embedded router and the sim server."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import threading
+
+from rich.console import Console
+
+from bridge.protocol import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT, check_name
+from bridge.server import Bridge
+from bridge.session import LOOPBACK_ANY_PORT, open_session
+from bridge.sims import SIMS, parse_sim
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``--connect`` / ``--listen`` / ``--prefix`` options every bus command shares."""
+    parser.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to connect to, repeatable (default {DEFAULT_ROUTER_ENDPOINT}: "
+        "the embedded router; an external zenohd works the same)",
+    )
+    parser.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to listen on, repeatable (default {LOOPBACK_ANY_PORT})",
+    )
+    parser.add_argument(
+        "--prefix", default=DEFAULT_PREFIX, help=f"key prefix (default {DEFAULT_PREFIX})"
+    )
+
+
+def wait_for_signal() -> None:
+    """Block until SIGINT or SIGTERM."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    stop.wait()
+
+
+def register_router(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "router",
+        help="run the embedded Zenoh router (no zenohd needed)",
+        description="Run a Zenoh router in this process, a Python session in router mode. "
+        "Every other command connects to it by default.",
+    )
+    parser.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"endpoint to listen on, repeatable (default {DEFAULT_ROUTER_ENDPOINT}; "
+        "tcp/0.0.0.0:7447 to serve other hosts)",
+    )
+    parser.add_argument(
+        "--connect", action="append", default=[], metavar="ENDPOINT", help="other routers to join"
+    )
+    parser.set_defaults(handler=run_router)
+
+
+def run_router(args: argparse.Namespace) -> int:
+    console = Console(stderr=True)
+    listen = args.listen or [DEFAULT_ROUTER_ENDPOINT]
+    try:
+        session = open_session("router", connect=args.connect, listen=listen)
+    except ValueError as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        return 2
+    console.print(f"router {session.zid()} listening on {', '.join(listen)}; Ctrl-C stops it")
+    try:
+        wait_for_signal()
+    finally:
+        session.close()
+    return 0
+
+
+def register_bridge(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "bridge",
+        help="host N instances of a sim on the bus",
+        description="Host COUNT instances of a sim on the bus: lockstep (pause-per-step) by "
+        "default, or free-running in real time with --realtime.",
+    )
+    parser.add_argument(
+        "--sim",
+        default="c172",
+        metavar="NAME[:VARIANT]",
+        help="sim to host: "
+        + "; ".join(f"{name} (variants {', '.join(spec.variants)})" for name, spec in SIMS.items()),
+    )
+    parser.add_argument("--count", type=int, default=1, help="number of instances (default 1)")
+    parser.add_argument(
+        "--name",
+        default=None,
+        help="bridge name on the bus (default HOST-PID); name it to let clients resume after a "
+        "restart",
+    )
+    parser.add_argument(
+        "--realtime",
+        type=float,
+        default=None,
+        metavar="SPEED",
+        help="free-run at SPEED x wall clock (1.0 = real time) instead of lockstep",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=None, help="real time: seed of the first resets"
+    )
+    add_bus_arguments(parser)
+    parser.set_defaults(handler=run_bridge)
+
+
+def run_bridge(args: argparse.Namespace) -> int:
+    console = Console(stderr=True)
+    name = args.name or f"{socket.gethostname()}-{os.getpid()}"
+    try:
+        spec, variant = parse_sim(args.sim)
+        check_name("bridge name", name)
+        session = open_session(
+            connect=args.connect or [DEFAULT_ROUTER_ENDPOINT],
+            listen=args.listen or [LOOPBACK_ANY_PORT],
+        )
+    except ValueError as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        return 2
+    try:
+        bridge = Bridge(
+            session, spec, variant, args.count, name, args.prefix, args.realtime, args.seed
+        )
+    except ValueError as exc:
+        session.close()
+        console.print(f"[red]error:[/red] {exc}")
+        return 2
+    bridge.start()
+    mode = "lockstep" if args.realtime is None else f"real time x{args.realtime:g}"
+    console.print(
+        f"bridge {name}: {args.count} x {spec.name}:{variant}, {mode}, under {bridge.keys.base}"
+    )
+    try:
+        wait_for_signal()
+    finally:
+        bridge.close()
+        session.close()
+    return 0

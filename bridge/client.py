@@ -1,0 +1,511 @@
+"""The bus turned back into Gymnasium: :class:`RemoteEnv` and :class:`RemoteVectorEnv`.
+
+``RemoteVectorEnv(sim="c172", num_envs=16)`` finds bridges through their liveliness tokens,
+spreads its instances evenly over them (rows in bridge-name order; it may span several bridges,
+on several machines, which then step in parallel), and steps all of them with one concurrent
+query per bridge: one round trip per vector step. Its autoreset is Gymnasium's next-step mode,
+as ``gymnasium.make_vec``'s local vector envs: the step after an episode ends resets that
+instance and returns its first observation with reward 0 and neither flag set. With the same seeds and actions it returns the
+same bits as the local vector env.
+
+A bridge that disappears (its process killed) is noticed through liveliness, within
+milliseconds on one host: the call in flight, or the next one, raises :class:`BridgeLost`. With
+``wait=True`` a vector env instead waits for a bridge of the same name to come back and carries
+on: the lost instances report ``truncated`` (``info["bridge_restarted"]``) and autoreset.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import zenoh
+
+from bridge.protocol import (
+    DEFAULT_PREFIX,
+    DEFAULT_ROUTER_ENDPOINT,
+    PROTOCOL_VERSION,
+    BridgeInfo,
+    ErrorReply,
+    GetReply,
+    GetRequest,
+    Keys,
+    Message,
+    PauseReply,
+    PauseRequest,
+    ProtocolError,
+    ResetReply,
+    ResetRequest,
+    SetPoseReply,
+    SetPoseRequest,
+    SpaceSpec,
+    StepReply,
+    StepRequest,
+    decode,
+    encode,
+)
+from bridge.session import open_session
+
+# Error codes that mean "your input was wrong": raised as ValueError, like the local env does.
+_INPUT_ERRORS = frozenset(
+    {
+        "too_large",
+        "malformed",
+        "invalid",
+        "bad_shape",
+        "invalid_value",
+        "unknown_field",
+        "unknown_key",
+    }
+)
+LOST_GRACE_S = 1.0
+
+
+class BridgeLost(RuntimeError):
+    """A bridge this client uses has left the bus (its process ended or its link broke)."""
+
+    def __init__(self, bridge: str) -> None:
+        super().__init__(f"bridge {bridge!r} left the bus")
+        self.bridge = bridge
+
+
+class BridgeError(RuntimeError):
+    """A bridge refused a request for a reason of state (paused, needs a reset, ...)."""
+
+    def __init__(self, bridge: str, code: str, message: str) -> None:
+        super().__init__(f"bridge {bridge!r}: {code}: {message}")
+        self.bridge, self.code, self.message = bridge, code, message
+
+
+class BridgeRejected(ValueError):
+    """A bridge rejected a request's content (bad shape, non-finite value, unknown option...)."""
+
+    def __init__(self, bridge: str, code: str, message: str) -> None:
+        super().__init__(f"bridge {bridge!r}: {code}: {message}")
+        self.bridge, self.code, self.message = bridge, code, message
+
+
+def box(spec: SpaceSpec) -> gym.spaces.Box:
+    """The Gymnasium space a :class:`SpaceSpec` describes."""
+    dtype = np.dtype(spec.dtype)
+    return gym.spaces.Box(
+        np.asarray(spec.low, dtype=dtype).reshape(spec.shape),
+        np.asarray(spec.high, dtype=dtype).reshape(spec.shape),
+        dtype=dtype,
+    )
+
+
+class Bus:
+    """One client's view of a sim's bridges: discovery, liveliness and queries.
+
+    Opens a peer session to ``connect`` unless given ``session`` (which it then leaves open).
+    """
+
+    def __init__(
+        self,
+        sim: str,
+        connect: Sequence[str] = (DEFAULT_ROUTER_ENDPOINT,),
+        prefix: str = DEFAULT_PREFIX,
+        timeout: float = 10.0,
+        session: zenoh.Session | None = None,
+    ) -> None:
+        self.sim, self.prefix, self.timeout = sim, prefix, timeout
+        self._owns_session = session is None
+        self.session = session if session is not None else open_session(connect=connect)
+        self._alive: set[str] = set()
+        self._changed = threading.Condition()
+        self._tokens = self.session.liveliness().declare_subscriber(
+            Keys(sim, "*", prefix).base, self._on_token, history=True
+        )
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._changed:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(name)
+            else:
+                self._alive.discard(name)
+            self._changed.notify_all()
+
+    def keys(self, bridge: str) -> Keys:
+        return Keys(self.sim, bridge, self.prefix)
+
+    def alive(self) -> set[str]:
+        with self._changed:
+            return set(self._alive)
+
+    def wait_for(self, predicate: Any, timeout: float | None) -> bool:
+        """Wait until ``predicate(alive_names)`` holds; False on timeout."""
+        with self._changed:
+            return self._changed.wait_for(lambda: predicate(self._alive), timeout)
+
+    def discover(self, bridges: Sequence[str] | None, timeout: float) -> list[BridgeInfo]:
+        """The named bridges (or every bridge seen within ``timeout``), checked and sorted."""
+        if bridges:
+            wanted = set(bridges)
+            if not self.wait_for(lambda alive: wanted <= alive, timeout):
+                raise LookupError(
+                    f"bridges {sorted(wanted - self.alive())} for sim {self.sim!r} not found "
+                    f"on the bus within {timeout} s"
+                )
+            names = sorted(wanted)
+        else:
+            if not self.wait_for(bool, timeout):
+                raise LookupError(f"no bridge for sim {self.sim!r} on the bus within {timeout} s")
+            names = sorted(self.alive())
+        infos = [self.info(name) for name in names]
+        for info in infos:
+            if info.version != PROTOCOL_VERSION:
+                raise RuntimeError(
+                    f"bridge {info.bridge} speaks protocol v{info.version}, not v{PROTOCOL_VERSION}"
+                )
+        return infos
+
+    def info(self, bridge: str) -> BridgeInfo:
+        return self.query_all([(bridge, self.keys(bridge).verb("info"), None)], BridgeInfo)[0]
+
+    def query_all(
+        self,
+        calls: Sequence[tuple[str, str, Message | None]],
+        reply_type: type[Message],
+        return_exceptions: bool = False,
+    ) -> list[Any]:
+        """Send every ``(bridge, key, request)`` at once, then collect the replies in order.
+
+        Every reply is collected before anything is raised, so a failure on one bridge never
+        hides what the others did. With ``return_exceptions`` a failed call's entry is its
+        exception instead.
+        """
+        alive = self.alive()
+        pending = [
+            (
+                bridge,
+                None
+                if bridge not in alive
+                else self.session.get(
+                    key, payload=None if request is None else encode(request), timeout=self.timeout
+                ),
+            )
+            for bridge, key, request in calls
+        ]
+        results: list[Any] = []
+        for bridge, handler in pending:
+            try:
+                if handler is None:
+                    raise BridgeLost(bridge)
+                results.append(self._collect(bridge, handler, reply_type))
+            except (BridgeLost, BridgeError, BridgeRejected, TimeoutError) as exc:
+                results.append(exc)
+        if not return_exceptions:
+            for result in results:
+                if isinstance(result, Exception):
+                    raise result
+        return results
+
+    def _collect(self, bridge: str, handler: Any, reply_type: type[Message]) -> Any:
+        replies = list(handler)  # one reply, then the query finishes
+        reply = replies[-1] if replies else None
+        if reply is None:  # nobody answered: the bridge is gone, or far too slow
+            if self.wait_for(lambda alive: bridge not in alive, LOST_GRACE_S):
+                raise BridgeLost(bridge)
+            raise TimeoutError(f"bridge {bridge!r} gave no reply within {self.timeout} s")
+        if reply.ok is None:
+            error = _error_of(reply.err.payload.to_bytes())
+            kind = BridgeRejected if error.code in _INPUT_ERRORS else BridgeError
+            raise kind(bridge, error.code, error.message)
+        return decode(reply.ok.payload.to_bytes(), reply_type)
+
+    def close(self) -> None:
+        self._tokens.undeclare()
+        if self._owns_session:
+            self.session.close()
+
+
+def _error_of(payload: bytes) -> ErrorReply:
+    try:
+        return decode(payload, ErrorReply)
+    except ProtocolError:
+        return ErrorReply(code="internal", message=payload[:200].decode(errors="replace"))
+
+
+class RemoteEnv(gym.Env):
+    """One bridged instance as a ``gymnasium.Env``, addressed on its own keys.
+
+    Args:
+        sim: the sim's name on the bus (``"c172"``).
+        bridge: the bridge's name; by default the first (by name) found on the bus.
+        instance: the instance's index on that bridge.
+        connect: Zenoh endpoints to connect to (default: the embedded router on this machine).
+        timeout: seconds to wait for a reply.
+        session: an open Zenoh session to use instead of opening one.
+    """
+
+    metadata = {"render_modes": []}  # noqa: RUF012  (Gymnasium's class attribute)
+
+    def __init__(
+        self,
+        sim: str = "c172",
+        bridge: str | None = None,
+        instance: int = 0,
+        connect: Sequence[str] = (DEFAULT_ROUTER_ENDPOINT,),
+        prefix: str = DEFAULT_PREFIX,
+        timeout: float = 10.0,
+        discover_timeout: float = 5.0,
+        session: zenoh.Session | None = None,
+    ) -> None:
+        self.bus = Bus(sim, connect, prefix, timeout, session)
+        try:
+            info = self.bus.discover([bridge] if bridge else None, discover_timeout)[0]
+            if not 0 <= instance < info.count:
+                raise ValueError(
+                    f"bridge {info.bridge} has instances 0..{info.count - 1}, not {instance}"
+                )
+        except BaseException:
+            self.bus.close()
+            raise
+        self.bridge_info, self.instance = info, instance
+        self._keys = self.bus.keys(info.bridge)
+        self.observation_space = box(info.observation_space)
+        self.action_space = box(info.action_space)
+
+    def _call(self, verb: str, request: Message, reply_type: type[Message]) -> Any:
+        key = self._keys.instance_verb(self.instance, verb)
+        return self.bus.query_all([(self.bridge_info.bridge, key, request)], reply_type)[0]
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        reply = self._call("reset", ResetRequest(seeds=[seed], options=options), ResetReply)
+        return np.asarray(reply.observations[0], dtype=self.observation_space.dtype), reply.infos[0]
+
+    def step(self, action: Any):
+        row = np.asarray(action, dtype=np.float64).tolist()
+        try:
+            reply = self._call("step", StepRequest(actions=[row]), StepReply)
+        except BridgeError as exc:
+            if exc.code == "not_reset":
+                raise RuntimeError("call reset() before step(), and after an episode ends") from exc
+            raise
+        obs = np.asarray(reply.observations[0], dtype=self.observation_space.dtype)
+        return obs, reply.rewards[0], reply.terminated[0], reply.truncated[0], reply.infos[0]
+
+    def telemetry(self, fields: list[str] | None = None) -> dict[str, Any]:
+        return self._call("get", GetRequest(fields=fields), GetReply).values[0]
+
+    def set_pose(self, **pose: float) -> dict[str, Any]:
+        return self._call("set", SetPoseRequest(**pose), SetPoseReply).values[0]
+
+    def pause(self, paused: bool = True) -> bool:
+        return self._call("pause", PauseRequest(paused=paused), PauseReply).paused[0]
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+class RemoteVectorEnv(gym.vector.VectorEnv):
+    """``num_envs`` bridged instances as one ``gymnasium.vector.VectorEnv``.
+
+    Args:
+        sim: the sim's name on the bus (``"c172"``).
+        num_envs: how many instances to take, spread evenly over the bridges.
+        connect: Zenoh endpoints to connect to (default: the embedded router on this machine).
+        bridges: use only these bridges (all of them must be found).
+        wait: on a lost bridge, wait for it to come back instead of raising :class:`BridgeLost`.
+        wait_timeout: how long ``wait`` waits, in seconds (``None``: for ever).
+        timeout: seconds to wait for a reply.
+        discover_timeout: seconds to wait for the bridges to appear.
+        session: an open Zenoh session to use instead of opening one.
+    """
+
+    metadata = {"autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}  # noqa: RUF012
+
+    def __init__(
+        self,
+        sim: str = "c172",
+        num_envs: int = 1,
+        connect: Sequence[str] = (DEFAULT_ROUTER_ENDPOINT,),
+        prefix: str = DEFAULT_PREFIX,
+        bridges: Sequence[str] | None = None,
+        wait: bool = False,
+        wait_timeout: float | None = None,
+        timeout: float = 10.0,
+        discover_timeout: float = 5.0,
+        session: zenoh.Session | None = None,
+    ) -> None:
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.bus = Bus(sim, connect, prefix, timeout, session)
+        try:
+            self._plan = self._allocate(self.bus.discover(bridges, discover_timeout), num_envs)
+        except BaseException:
+            self.bus.close()
+            raise
+        self.num_envs, self.wait, self.wait_timeout = num_envs, wait, wait_timeout
+        self.single_observation_space = box(self._infos[0].observation_space)
+        self.single_action_space = box(self._infos[0].action_space)
+        self.observation_space = gym.vector.utils.batch_space(
+            self.single_observation_space, num_envs
+        )
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
+        self._last_obs = np.zeros(
+            self.observation_space.shape, dtype=self.single_observation_space.dtype
+        )
+        self._started = False
+
+    def _allocate(
+        self, infos: list[BridgeInfo], num_envs: int
+    ) -> list[tuple[str, list[int], slice]]:
+        first = infos[0]
+        for info in infos:
+            if info.mode != "lockstep":
+                raise ValueError(
+                    f"bridge {info.bridge} runs in real time; a vector env needs lockstep"
+                )
+            if (info.observation_space, info.action_space) != (
+                first.observation_space,
+                first.action_space,
+            ):
+                raise ValueError(f"bridges {first.bridge} and {info.bridge} host different spaces")
+        # Spread the instances evenly over the bridges (round robin over spare capacity), so
+        # that bridges on other cores or machines step in parallel.
+        takes = [0] * len(infos)
+        while sum(takes) < num_envs:
+            spare = [k for k, info in enumerate(infos) if takes[k] < info.count]
+            if not spare:
+                found = ", ".join(f"{i.bridge} ({i.count})" for i in infos)
+                raise ValueError(
+                    f"asked for {num_envs} instances; the bridges have {sum(takes)}: {found}"
+                )
+            for k in spare[: num_envs - sum(takes)]:
+                takes[k] += 1
+        plan, start = [], 0
+        for info, take in zip(infos, takes, strict=True):
+            if take:
+                plan.append((info.bridge, list(range(take)), slice(start, start + take)))
+                start += take
+        self._infos = infos
+        return plan
+
+    @property
+    def bridges(self) -> list[str]:
+        """The bridges this env spans, in row order."""
+        return [bridge for bridge, _, _ in self._plan]
+
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ):
+        if seed is None:
+            seeds: list[int | None] = [None] * self.num_envs
+        elif isinstance(seed, int):
+            seeds = [seed + i for i in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"{len(seeds)} seeds for {self.num_envs} envs")
+        calls = [
+            (
+                bridge,
+                self.bus.keys(bridge).verb("reset"),
+                ResetRequest(seeds=seeds[rows], options=options, instances=idx),
+            )
+            for bridge, idx, rows in self._plan
+        ]
+        replies = self._with_wait(lambda: self.bus.query_all(calls, ResetReply))
+        obs = self._stack([r.observations for r in replies])
+        infos: dict[str, Any] = {}
+        for row, info in enumerate(i for r in replies for i in r.infos):
+            infos = self._add_info(infos, info, row)
+        self._last_obs, self._started = obs, True
+        return obs, infos
+
+    def step(self, actions: Any):
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        actions = np.asarray(actions, dtype=np.float64)
+        if actions.shape != self.action_space.shape:
+            raise ValueError(
+                f"actions must have shape {self.action_space.shape}, got {actions.shape}"
+            )
+        if not np.isfinite(actions).all():
+            raise ValueError("actions must be finite")
+        rows = actions.tolist()
+        calls = [
+            (
+                bridge,
+                self.bus.keys(bridge).verb("step"),
+                StepRequest(actions=rows[sl], instances=idx, autoreset=True),
+            )
+            for bridge, idx, sl in self._plan
+        ]
+        observations: list[Any] = []
+        rewards: list[float] = []
+        terminated: list[bool] = []
+        truncated: list[bool] = []
+        infos_by_row: list[dict[str, Any]] = []
+        for (_, idx, sl), reply in zip(self._plan, self._step_replies(calls), strict=True):
+            if reply is None:  # the bridge came back empty: those episodes end here
+                observations += self._last_obs[sl].tolist()
+                rewards += [0.0] * len(idx)
+                terminated += [False] * len(idx)
+                truncated += [True] * len(idx)
+                infos_by_row += [{"bridge_restarted": True}] * len(idx)
+                continue
+            observations += reply.observations
+            rewards += reply.rewards
+            terminated += reply.terminated
+            truncated += reply.truncated
+            infos_by_row += reply.infos
+        obs = np.asarray(observations, dtype=self.single_observation_space.dtype)
+        infos: dict[str, Any] = {}
+        for row, info in enumerate(infos_by_row):
+            if info:
+                infos = self._add_info(infos, info, row)
+        self._last_obs = obs
+        return (
+            obs,
+            np.asarray(rewards, dtype=np.float64),
+            np.asarray(terminated, dtype=np.bool_),
+            np.asarray(truncated, dtype=np.bool_),
+            infos,
+        )
+
+    def _step_replies(self, calls: list[tuple[str, str, Message]]) -> list[StepReply | None]:
+        """The step replies in plan order; ``None`` for a bridge that was lost and came back."""
+        results = self.bus.query_all(calls, StepReply, return_exceptions=True)
+        for result in results:
+            if isinstance(result, Exception) and not (self.wait and isinstance(result, BridgeLost)):
+                raise result
+        replies: list[StepReply | None] = []
+        for result in results:
+            if isinstance(result, BridgeLost):
+                self._wait_back(result.bridge)
+                replies.append(None)
+            else:
+                replies.append(result)
+        return replies
+
+    def _with_wait(self, query: Any) -> Any:
+        while True:
+            try:
+                return query()
+            except BridgeLost as lost:
+                if not self.wait:
+                    raise
+                self._wait_back(lost.bridge)
+
+    def _wait_back(self, bridge: str) -> None:
+        if not self.bus.wait_for(lambda alive: bridge in alive, self.wait_timeout):
+            raise BridgeLost(bridge)
+        needed = max(idx[-1] for b, idx, _ in self._plan if b == bridge) + 1
+        if self.bus.info(bridge).count < needed:
+            raise RuntimeError(f"bridge {bridge} came back with fewer than {needed} instances")
+
+    def _stack(self, parts: list[list[Any]]) -> np.ndarray:
+        return np.asarray(
+            [row for part in parts for row in part], dtype=self.single_observation_space.dtype
+        )
+
+    def close_extras(self, **kwargs: Any) -> None:
+        self.bus.close()

@@ -1,0 +1,321 @@
+"""The Skybridge wire protocol: key expressions and every message, defined once.
+
+Messages are UTF-8 JSON objects, each described by one :class:`msgspec.Struct` below. The same
+classes validate on decode (types, unknown fields, ranges, finite numbers, a size cap) and give
+each message's JSON Schema (:func:`json_schema`), which the bridge, the clients, the recorder and
+the adapters all share. ``PROTOCOL_VERSION`` is in every schema's ``$id`` and in
+:class:`BridgeInfo`; a change that breaks old peers bumps it.
+
+Key layout under a prefix (default ``skybridge``), for a bridge named ``B`` hosting sim ``S``::
+
+    <prefix>/S/B                  liveliness token of the bridge
+    <prefix>/S/B/<verb>           batch queries for the bridge's instances:
+                                  step, reset, pause, get, set, info
+    <prefix>/S/B/diagnostics      publication: counters (dropped ctrl puts, rejected queries)
+    <prefix>/S/B/<i>              liveliness token of instance i (0-based)
+    <prefix>/S/B/<i>/<verb>       queries for instance i alone: step, reset, pause, get, set
+    <prefix>/S/B/<i>/state        publication: instance i's telemetry after every step
+    <prefix>/S/B/<i>/ctrl         subscription: real-time controls for instance i (latest wins)
+
+A query is answered with exactly one reply: the ``*Reply`` message, or an error reply
+(:class:`ErrorReply`, sent with Zenoh's ``reply_err``).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Annotated, Any, Literal, TypeVar
+
+import msgspec
+from msgspec import Meta, Struct
+
+PROTOCOL_VERSION = 1
+DEFAULT_PREFIX = "skybridge"
+DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+MAX_PAYLOAD_BYTES = 1 << 20
+
+# JSON has no NaN or Inf literals; the bounds also reject overflowing literals such as 1e999.
+Finite = Annotated[float, Meta(ge=-1e15, le=1e15)]
+Index = Annotated[int, Meta(ge=0, lt=1 << 16)]
+Seed = Annotated[int, Meta(ge=0, le=(1 << 63) - 1)]
+Name = Annotated[str, Meta(pattern=r"^[A-Za-z0-9_.-]{1,64}$")]
+
+QUERY_VERBS = ("step", "reset", "pause", "get", "set")
+BRIDGE_VERBS = (*QUERY_VERBS, "info")
+_CHUNK = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+class Message(Struct, forbid_unknown_fields=True):
+    """Base of every message: unknown fields are an error, never silently dropped."""
+
+
+class StepRequest(Message):
+    """Advance each addressed instance exactly one agent step.
+
+    ``actions`` holds one row per addressed instance: the instances listed in ``instances``, or
+    all of the bridge's in order when it is ``None`` (on an instance key: exactly one row).
+    With ``autoreset`` an instance whose episode ended on the previous step is reset instead of
+    stepped, Gymnasium's next-step autoreset: its row of the reply is the reset observation with
+    reward 0 and neither flag set.
+    """
+
+    actions: list[list[Finite]]
+    instances: list[Index] | None = None
+    autoreset: bool = False
+
+
+class StepReply(Message):
+    observations: list[Any]
+    rewards: list[float]
+    terminated: list[bool]
+    truncated: list[bool]
+    infos: list[dict[str, Any]]
+
+
+class ResetRequest(Message):
+    """Start new episodes. ``seeds`` has one entry per addressed instance (or is ``None``);
+    ``options`` are the sim's reset options (for the C172, per-episode task overrides)."""
+
+    seeds: list[Seed | None] | None = None
+    options: dict[str, Any] | None = None
+    instances: list[Index] | None = None
+
+
+class ResetReply(Message):
+    observations: list[Any]
+    infos: list[dict[str, Any]]
+
+
+class PauseRequest(Message):
+    """Freeze (``paused=True``) or release the addressed instances, as X-Plane's SIMU."""
+
+    paused: bool
+    instances: list[Index] | None = None
+
+
+class PauseReply(Message):
+    paused: list[bool]
+
+
+class GetRequest(Message):
+    """Read named telemetry fields (all of them when ``fields`` is ``None``), as XPC's GETD."""
+
+    fields: list[str] | None = None
+    instances: list[Index] | None = None
+
+
+class GetReply(Message):
+    values: list[dict[str, Any]]
+
+
+class SetPoseRequest(Message):
+    """Place the aircraft, as XPC's POSI: the given fields change, the others keep their value.
+
+    The flight re-initialises at the new pose with its current airspeed and weather; the
+    episode, its step count and its target carry on.
+    """
+
+    latitude_deg: Annotated[float, Meta(ge=-89.0, le=89.0)] | None = None
+    longitude_deg: Annotated[float, Meta(ge=-180.0, le=180.0)] | None = None
+    altitude_ft: Annotated[float, Meta(ge=0.0, le=40_000.0)] | None = None
+    heading_deg: Annotated[float, Meta(ge=0.0, le=360.0)] | None = None
+    pitch_deg: Annotated[float, Meta(ge=-90.0, le=90.0)] | None = None
+    roll_deg: Annotated[float, Meta(ge=-180.0, le=180.0)] | None = None
+    airspeed_kcas: Annotated[float, Meta(ge=0.0, le=300.0)] | None = None
+    instances: list[Index] | None = None
+
+
+class SetPoseReply(Message):
+    values: list[dict[str, Any]]
+
+
+class Control(Message):
+    """A real-time control put on an instance's ``ctrl`` key: the action held until the next."""
+
+    action: list[Finite]
+
+
+class ErrorReply(Message):
+    """The payload of every error reply. ``code`` is one of :data:`ERROR_CODES`."""
+
+    code: str
+    message: str
+
+
+class SpaceSpec(Message):
+    """A Gymnasium ``Box``: enough for a client to rebuild the space exactly."""
+
+    shape: list[int]
+    low: list[float]
+    high: list[float]
+    dtype: str
+
+
+class BridgeInfo(Message):
+    bridge: str
+    sim: str
+    variant: str
+    count: int
+    version: int
+    mode: Literal["lockstep", "realtime"]
+    speed: float
+    agent_hz: float
+    observation_space: SpaceSpec
+    action_space: SpaceSpec
+    telemetry_fields: list[str]
+
+
+class State(Message):
+    """An instance's telemetry record, published on its ``state`` key after every step."""
+
+    bridge: str
+    instance: int
+    episode: int
+    step: int
+    paused: bool
+    stamp_ns: int
+    telemetry: dict[str, Any]
+
+
+class Diagnostics(Message):
+    """Published every second on the bridge's ``diagnostics`` key. ``busy_s`` is the total
+    time spent serving queries: its growth against the wall clock is the bridge's load."""
+
+    bridge: str
+    served_queries: int
+    rejected_queries: int
+    accepted_ctrl: int
+    dropped_ctrl: int
+    busy_s: float
+    last_error: str
+
+
+ERROR_CODES = {
+    "too_large": "the payload exceeds MAX_PAYLOAD_BYTES",
+    "malformed": "the payload is not valid JSON",
+    "invalid": "the message does not match its schema",
+    "unknown_key": "no such verb or instance under this bridge",
+    "bad_shape": "wrong number of rows, or of values in a row",
+    "invalid_value": "the sim rejected a value (non-finite, out of range, unknown option)",
+    "unknown_field": "a telemetry field the sim does not have",
+    "paused": "an addressed instance is paused",
+    "not_reset": "an addressed instance needs a reset first",
+    "realtime": "lockstep steps are refused while the bridge runs in real time",
+    "internal": "the bridge failed; the message says how",
+}
+
+MESSAGES: tuple[type[Message], ...] = (
+    StepRequest,
+    StepReply,
+    ResetRequest,
+    ResetReply,
+    PauseRequest,
+    PauseReply,
+    GetRequest,
+    GetReply,
+    SetPoseRequest,
+    SetPoseReply,
+    Control,
+    ErrorReply,
+    BridgeInfo,
+    State,
+    Diagnostics,
+)
+# The request each query verb takes, and the reply it gives.
+REQUESTS: dict[str, type[Message]] = {
+    "step": StepRequest,
+    "reset": ResetRequest,
+    "pause": PauseRequest,
+    "get": GetRequest,
+    "set": SetPoseRequest,
+}
+
+M = TypeVar("M", bound=Message)
+
+
+class ProtocolError(ValueError):
+    """A message that cannot be accepted; ``code`` is one of :data:`ERROR_CODES`."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+    def to_reply(self) -> ErrorReply:
+        return ErrorReply(code=self.code, message=self.message)
+
+
+_encoder = msgspec.json.Encoder()
+_decoders: dict[type, msgspec.json.Decoder] = {}
+
+
+def encode(message: Message) -> bytes:
+    """The JSON bytes of ``message``."""
+    return _encoder.encode(message)
+
+
+def decode(payload: bytes | bytearray | memoryview | None, message_type: type[M]) -> M:
+    """Parse and validate ``payload`` as ``message_type``; raise :class:`ProtocolError`."""
+    data = b"{}" if payload is None or len(payload) == 0 else payload
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError("too_large", f"{len(data)} bytes, at most {MAX_PAYLOAD_BYTES}")
+    decoder = _decoders.get(message_type)
+    if decoder is None:
+        decoder = _decoders[message_type] = msgspec.json.Decoder(message_type)
+    try:
+        return decoder.decode(data)
+    except msgspec.ValidationError as exc:
+        raise ProtocolError("invalid", f"{message_type.__name__}: {exc}") from None
+    except msgspec.DecodeError as exc:
+        raise ProtocolError("malformed", str(exc)) from None
+
+
+def json_schema(message_type: type[Message]) -> dict[str, Any]:
+    """The JSON Schema (draft 2020-12) of one message type, with a versioned ``$id``."""
+    schema = msgspec.json.schema(message_type)
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "$id": f"urn:skybridge:v{PROTOCOL_VERSION}:{message_type.__name__}",
+        **schema,
+    }
+
+
+def check_name(kind: str, name: str) -> str:
+    """A key chunk (sim, bridge or prefix part): letters, digits, ``_ . -``; no wildcards."""
+    if not isinstance(name, str) or not _CHUNK.match(name):
+        raise ValueError(f"{kind} {name!r} must be 1-64 characters of A-Z a-z 0-9 _ . -")
+    return name
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The key expressions of one bridge (or, with ``bridge="*"``, of every bridge of a sim)."""
+
+    sim: str
+    bridge: str = "*"
+    prefix: str = DEFAULT_PREFIX
+
+    def __post_init__(self) -> None:
+        check_name("sim", self.sim)
+        if self.bridge != "*":
+            check_name("bridge", self.bridge)
+        for part in self.prefix.split("/"):
+            check_name("prefix part", part)
+
+    @property
+    def base(self) -> str:
+        """The bridge's own key: its liveliness token; everything else sits under it."""
+        return f"{self.prefix}/{self.sim}/{self.bridge}"
+
+    def verb(self, verb: str) -> str:
+        """A batch query key (``step``, ``reset``, ... ``info``) or ``diagnostics``."""
+        return f"{self.base}/{verb}"
+
+    def instance(self, index: int) -> str:
+        """Instance ``index``'s liveliness token; its keys sit under it."""
+        return f"{self.base}/{index}"
+
+    def instance_verb(self, index: int, verb: str) -> str:
+        """One instance's query key, or its ``state`` / ``ctrl`` key."""
+        return f"{self.base}/{index}/{verb}"

@@ -1,0 +1,413 @@
+"""The bridge: N instances of one sim on the bus, as X-Plane Connect serves one X-Plane.
+
+Lockstep (the default) is pause-per-step: an instance moves exactly one agent step per step
+query and never in between. Real time free-runs every unpaused instance at ``speed`` times the
+wall clock on the latest control put on its ``ctrl`` key. Either way every step publishes the
+instance's telemetry on its ``state`` key (when anyone subscribes to it).
+
+All queries are served in arrival order by one thread, so a query sees the instances exactly
+as the previous one left them. A query is validated whole before any instance moves: a bad
+request is answered with an error and changes nothing.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import zenoh
+
+from bridge.protocol import (
+    PROTOCOL_VERSION,
+    REQUESTS,
+    BridgeInfo,
+    Control,
+    Diagnostics,
+    GetReply,
+    GetRequest,
+    Keys,
+    PauseReply,
+    PauseRequest,
+    ProtocolError,
+    ResetReply,
+    ResetRequest,
+    SetPoseReply,
+    SetPoseRequest,
+    SpaceSpec,
+    State,
+    StepReply,
+    StepRequest,
+    decode,
+    encode,
+)
+from bridge.sims import SimSpec
+
+log = logging.getLogger(__name__)
+_JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+def space_spec(space: gym.Space) -> SpaceSpec:
+    if not isinstance(space, gym.spaces.Box):
+        raise TypeError(f"only Box spaces travel on the bus, got {space}")
+    return SpaceSpec(
+        shape=list(space.shape),
+        low=space.low.ravel().tolist(),
+        high=space.high.ravel().tolist(),
+        dtype=str(space.dtype),
+    )
+
+
+class Bridge:
+    """Hosts ``count`` instances of ``spec`` on ``session`` under the bridge name ``name``.
+
+    ``speed=None`` is lockstep; a number is real time at that multiple of the wall clock.
+    ``seed`` seeds the first reset of instance ``i`` with ``seed + i`` in real time (lockstep
+    clients seed their own resets). Call :meth:`start`, then :meth:`close`.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        spec: SimSpec,
+        variant: str,
+        count: int,
+        name: str,
+        prefix: str,
+        speed: float | None = None,
+        seed: int | None = None,
+    ) -> None:
+        if not 1 <= count <= 4096:
+            raise ValueError(f"count must be 1..4096, got {count}")
+        if speed is not None and not 0.01 <= speed <= 1000.0:
+            raise ValueError(f"real-time speed must be 0.01..1000, got {speed}")
+        self.session, self.spec, self.variant, self.count = session, spec, variant, count
+        self.keys = Keys(spec.name, name, prefix)
+        self.speed, self.seed = speed, seed
+        self.envs = [spec.make(variant) for _ in range(count)]
+        self.telemetry_fields = tuple(spec.telemetry(self.envs[0]))
+        self._needs_reset = [True] * count
+        self._paused = [False] * count
+        self._episodes = [0] * count
+        self._steps = [0] * count
+        self._controls = [list(spec.neutral_action)] * count
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._counts = {"served": 0, "rejected": 0, "ctrl_ok": 0, "ctrl_dropped": 0}
+        self._last_error = ""
+        self._busy_s = 0.0
+        self._listened = [False] * count
+        self._inbox: queue.SimpleQueue[zenoh.Query | None] = queue.SimpleQueue()
+        self._declared: list[Any] = []
+        self._tokens: list[Any] = []
+
+    # -- lifecycle ------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Declare everything on the bus and start serving."""
+        s, keys = self.session, self.keys
+        self._state_pubs = [
+            s.declare_publisher(keys.instance_verb(i, "state"), encoding=_JSON)
+            for i in range(self.count)
+        ]
+        for i, pub in enumerate(self._state_pubs):
+            self._listened[i] = pub.matching_status.matching
+            self._declared.append(pub.declare_matching_listener(self._on_matching(i)))
+        self._diagnostics_pub = s.declare_publisher(keys.verb("diagnostics"), encoding=_JSON)
+        self._declared += [
+            s.declare_queryable(f"{keys.base}/**", self._inbox.put),
+            s.declare_subscriber(keys.instance_verb("*", "ctrl"), self._on_ctrl),
+            *self._state_pubs,
+            self._diagnostics_pub,
+        ]
+        # Tokens last: a client that sees them can use everything above.
+        self._tokens = [
+            s.liveliness().declare_token(keys.base),
+            *(s.liveliness().declare_token(keys.instance(i)) for i in range(self.count)),
+        ]
+        self._spawn(self._serve, "queries")
+        self._spawn(self._publish_diagnostics, "diagnostics")
+        if self.speed is not None:
+            self._spawn(self._run_realtime, "realtime")
+
+    def close(self) -> None:
+        """Leave the bus (the liveliness tokens first), stop serving and close the sims."""
+        for token in self._tokens:
+            token.undeclare()
+        self._tokens.clear()
+        self._stop.set()
+        self._inbox.put(None)
+        for thread in self._threads:
+            thread.join(timeout=5.0)
+        for entity in self._declared:
+            entity.undeclare()
+        self._declared.clear()
+        for env in self.envs:
+            env.close()
+
+    def _spawn(self, target: Any, name: str) -> None:
+        thread = threading.Thread(target=target, name=f"bridge-{name}", daemon=True)
+        thread.start()
+        self._threads.append(thread)
+
+    # -- queries --------------------------------------------------------------------------------
+
+    def _serve(self) -> None:
+        while (query := self._inbox.get()) is not None:
+            started = time.perf_counter()
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else None
+                reply = self.handle(str(query.key_expr), payload)
+                query.reply(query.key_expr, encode(reply), encoding=_JSON)
+                self._counts["served"] += 1
+            except ProtocolError as exc:
+                query.reply_err(encode(exc.to_reply()), encoding=_JSON)
+                self._reject(exc)
+            except Exception as exc:  # a bug, not bad input: answer and keep serving
+                log.exception("query %s failed", query.key_expr)
+                error = ProtocolError("internal", f"{type(exc).__name__}: {exc}")
+                query.reply_err(encode(error.to_reply()), encoding=_JSON)
+                self._reject(error)
+            finally:
+                query.drop()
+                self._busy_s += time.perf_counter() - started
+
+    def handle(self, key: str, payload: bytes | None) -> Any:
+        """Answer one query on ``key`` (under this bridge) with ``payload``; raise ProtocolError."""
+        parts = key[len(self.keys.base) + 1 :].split("/")
+        if len(parts) == 1 and parts[0] == "info":
+            return self.info()
+        if len(parts) == 1 and parts[0] in REQUESTS:
+            verb, single = parts[0], None
+        elif len(parts) == 2 and parts[0].isdigit() and parts[1] in REQUESTS:
+            verb, single = parts[1], int(parts[0])
+            if single >= self.count:
+                raise ProtocolError(
+                    "unknown_key", f"instance {single}; this bridge has {self.count}"
+                )
+        else:
+            raise ProtocolError("unknown_key", f"no query {key!r} on bridge {self.keys.bridge}")
+        request = decode(payload, REQUESTS[verb])
+        targets = self._targets(request.instances, single)
+        return getattr(self, f"_{verb}")(request, targets)
+
+    def info(self) -> BridgeInfo:
+        env = self.envs[0]
+        return BridgeInfo(
+            bridge=self.keys.bridge,
+            sim=self.spec.name,
+            variant=self.variant,
+            count=self.count,
+            version=PROTOCOL_VERSION,
+            mode="lockstep" if self.speed is None else "realtime",
+            speed=self.speed or 0.0,
+            agent_hz=self.spec.agent_hz(env),
+            observation_space=space_spec(env.observation_space),
+            action_space=space_spec(env.action_space),
+            telemetry_fields=list(self.telemetry_fields),
+        )
+
+    def _targets(self, instances: list[int] | None, single: int | None) -> list[int]:
+        if single is not None:
+            if instances is not None:
+                raise ProtocolError(
+                    "invalid", "'instances' belongs on the bridge's batch keys only"
+                )
+            return [single]
+        if instances is None:
+            return list(range(self.count))
+        if any(i >= self.count for i in instances) or len(set(instances)) != len(instances):
+            raise ProtocolError("unknown_key", f"instances {instances} on a bridge of {self.count}")
+        return instances
+
+    def _step(self, request: StepRequest, targets: list[int]) -> StepReply:
+        if self.speed is not None:
+            raise ProtocolError("realtime", "this bridge free-runs; send controls on the ctrl keys")
+        if len(request.actions) != len(targets):
+            raise ProtocolError(
+                "bad_shape", f"{len(request.actions)} action rows for {len(targets)} instances"
+            )
+        for row in request.actions:
+            self._check_action(row)
+        with self._lock:
+            for i in targets:
+                if self._paused[i]:
+                    raise ProtocolError("paused", f"instance {i} is paused")
+                if self._needs_reset[i] and not request.autoreset:
+                    raise ProtocolError("not_reset", f"instance {i} needs a reset")
+            reply = StepReply(observations=[], rewards=[], terminated=[], truncated=[], infos=[])
+            for i, action in zip(targets, request.actions, strict=True):
+                if self._needs_reset[i]:
+                    obs, info = self._reset_one(i, None, None)
+                    reward, terminated, truncated = 0.0, False, False
+                else:
+                    obs, reward, terminated, truncated, info = self._step_one(i, action)
+                reply.observations.append(obs.tolist())
+                reply.rewards.append(float(reward))
+                reply.terminated.append(bool(terminated))
+                reply.truncated.append(bool(truncated))
+                reply.infos.append(info)
+        return reply
+
+    def _reset(self, request: ResetRequest, targets: list[int]) -> ResetReply:
+        seeds = request.seeds if request.seeds is not None else [None] * len(targets)
+        if len(seeds) != len(targets):
+            raise ProtocolError("bad_shape", f"{len(seeds)} seeds for {len(targets)} instances")
+        reply = ResetReply(observations=[], infos=[])
+        with self._lock:
+            for i, seed in zip(targets, seeds, strict=True):
+                obs, info = self._reset_one(i, seed, request.options)
+                reply.observations.append(obs.tolist())
+                reply.infos.append(info)
+        return reply
+
+    def _pause(self, request: PauseRequest, targets: list[int]) -> PauseReply:
+        with self._lock:
+            for i in targets:
+                self._paused[i] = request.paused
+            return PauseReply(paused=[self._paused[i] for i in targets])
+
+    def _get(self, request: GetRequest, targets: list[int]) -> GetReply:
+        fields = request.fields if request.fields is not None else list(self.telemetry_fields)
+        unknown = sorted(set(fields) - set(self.telemetry_fields))
+        if unknown:
+            raise ProtocolError(
+                "unknown_field", f"{unknown}; fields are {list(self.telemetry_fields)}"
+            )
+        with self._lock:
+            records = [self.spec.telemetry(self.envs[i]) for i in targets]
+        return GetReply(values=[{f: record[f] for f in fields} for record in records])
+
+    def _set(self, request: SetPoseRequest, targets: list[int]) -> SetPoseReply:
+        pose = {
+            name: value
+            for name in self.spec.pose_fields
+            if (value := getattr(request, name, None)) is not None
+        }
+        if not pose:
+            raise ProtocolError("invalid", f"give at least one of {list(self.spec.pose_fields)}")
+        with self._lock:
+            for i in targets:
+                if self._needs_reset[i]:
+                    raise ProtocolError("not_reset", f"instance {i} needs a reset")
+            values = []
+            for i in targets:
+                try:
+                    self.spec.set_pose(self.envs[i], pose)
+                except ValueError as exc:
+                    raise ProtocolError("invalid_value", str(exc)) from None
+                self._publish_state(i)
+                values.append(self.spec.telemetry(self.envs[i]))
+        return SetPoseReply(values=values)
+
+    # -- the instances --------------------------------------------------------------------------
+
+    def _check_action(self, action: list[float]) -> None:
+        try:
+            self.spec.validate_action(self.envs[0], action)
+        except ValueError as exc:
+            raise ProtocolError(
+                "bad_shape" if "shape" in str(exc) else "invalid_value", str(exc)
+            ) from None
+
+    def _reset_one(self, i: int, seed: int | None, options: dict[str, Any] | None):
+        try:
+            obs, info = self.envs[i].reset(seed=seed, options=options)
+        except ValueError as exc:
+            raise ProtocolError("invalid_value", str(exc)) from None
+        self._needs_reset[i] = False
+        self._episodes[i] += 1
+        self._steps[i] = 0
+        self._publish_state(i)
+        return obs, info
+
+    def _step_one(self, i: int, action: list[float]):
+        obs, reward, terminated, truncated, info = self.envs[i].step(np.asarray(action))
+        self._needs_reset[i] = terminated or truncated
+        self._steps[i] += 1
+        self._publish_state(i)
+        return obs, reward, terminated, truncated, info
+
+    def _publish_state(self, i: int) -> None:
+        if not self._listened[i]:
+            return  # nobody subscribes: skip building the record
+        state = State(
+            bridge=self.keys.bridge,
+            instance=i,
+            episode=self._episodes[i],
+            step=self._steps[i],
+            paused=self._paused[i],
+            stamp_ns=time.time_ns(),
+            telemetry=self.spec.telemetry(self.envs[i]),
+        )
+        self._state_pubs[i].put(encode(state))
+
+    def _on_matching(self, i: int):
+        def update(status: zenoh.MatchingStatus) -> None:
+            self._listened[i] = status.matching
+
+        return update
+
+    # -- real time ------------------------------------------------------------------------------
+
+    def _on_ctrl(self, sample: zenoh.Sample) -> None:
+        """Store the latest valid control for its instance; drop and count anything else."""
+        try:
+            index = str(sample.key_expr).split("/")[-2]
+            if not index.isdigit() or int(index) >= self.count:
+                raise ProtocolError("unknown_key", f"no instance {index!r}")
+            control = decode(sample.payload.to_bytes(), Control)
+            self._check_action(control.action)
+        except ProtocolError as exc:
+            self._counts["ctrl_dropped"] += 1
+            self._last_error = f"ctrl {sample.key_expr}: {exc}"
+            return
+        self._controls[int(index)] = control.action
+        self._counts["ctrl_ok"] += 1
+
+    def _run_realtime(self) -> None:
+        assert self.speed is not None
+        period = 1.0 / (self.spec.agent_hz(self.envs[0]) * self.speed)
+        deadline = time.monotonic()
+        while not self._stop.is_set():
+            with self._lock:
+                for i in range(self.count):
+                    if self._paused[i]:
+                        continue
+                    if self._needs_reset[i]:
+                        first = self._episodes[i] == 0 and self.seed is not None
+                        self._reset_one(i, self.seed + i if first else None, None)
+                    else:
+                        self._step_one(i, self._controls[i])
+            deadline += period
+            delay = deadline - time.monotonic()
+            if delay < -1.0:  # fell more than a second behind: start the schedule afresh
+                deadline = time.monotonic()
+            elif delay > 0:
+                self._stop.wait(delay)
+
+    # -- diagnostics ----------------------------------------------------------------------------
+
+    def diagnostics(self) -> Diagnostics:
+        return Diagnostics(
+            bridge=self.keys.bridge,
+            served_queries=self._counts["served"],
+            rejected_queries=self._counts["rejected"],
+            accepted_ctrl=self._counts["ctrl_ok"],
+            dropped_ctrl=self._counts["ctrl_dropped"],
+            busy_s=self._busy_s,
+            last_error=self._last_error,
+        )
+
+    def _reject(self, error: ProtocolError) -> None:
+        self._counts["rejected"] += 1
+        self._last_error = str(error)
+
+    def _publish_diagnostics(self) -> None:
+        while not self._stop.wait(1.0):
+            self._diagnostics_pub.put(encode(self.diagnostics()))

@@ -1,0 +1,76 @@
+"""The sims a bridge can host, by name. A new sim registers a :class:`SimSpec` here and the
+server, the clients and the protocol need no change.
+
+A sim is named on the command line as ``NAME[:VARIANT]`` (``c172:steps``); the variant is the
+sim's own choice of configuration (for the C172, a task preset).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+
+from sim.c172 import POSE_FIELDS, C172Env, action_to_controls
+from sim.tasks import TASKS
+
+
+@dataclass(frozen=True)
+class SimSpec:
+    """How to host one sim on a bridge."""
+
+    name: str
+    variants: tuple[str, ...]
+    default_variant: str
+    make: Callable[[str], gym.Env]
+    agent_hz: Callable[[gym.Env], float]
+    telemetry: Callable[[gym.Env], dict[str, Any]]
+    # Raises ValueError for an action the sim would refuse, before anything moves.
+    validate_action: Callable[[gym.Env, list[float]], None]
+    # The action held in real time until the first ctrl put arrives.
+    neutral_action: tuple[float, ...]
+    pose_fields: tuple[str, ...] = ()
+
+    def set_pose(self, env: gym.Env, pose: dict[str, float]) -> None:
+        if not self.pose_fields:
+            raise ValueError(f"sim {self.name!r} has no pose to set")
+        env.set_pose(**pose)
+
+
+def _c172(variant: str) -> gym.Env:
+    return C172Env(variant)
+
+
+def _validate_c172_action(env: gym.Env, action: list[float]) -> None:
+    action_to_controls(action)
+
+
+SIMS: dict[str, SimSpec] = {
+    "c172": SimSpec(
+        name="c172",
+        variants=tuple(sorted(TASKS)),
+        default_variant="hold",
+        make=_c172,
+        agent_hz=lambda env: env.task.agent_hz,
+        telemetry=lambda env: env.telemetry(),
+        validate_action=_validate_c172_action,
+        neutral_action=(0.0, 0.0, 0.0, 0.0),
+        pose_fields=POSE_FIELDS,
+    ),
+}
+
+
+def parse_sim(text: str) -> tuple[SimSpec, str]:
+    """``"c172:steps"`` -> (the C172's spec, ``"steps"``); unknown names raise ``ValueError``."""
+    name, _, variant = text.partition(":")
+    spec = SIMS.get(name)
+    if spec is None:
+        raise ValueError(f"unknown sim {name!r}; expected one of {sorted(SIMS)}")
+    variant = variant or spec.default_variant
+    if variant not in spec.variants:
+        raise ValueError(
+            f"unknown {name} variant {variant!r}; expected one of {list(spec.variants)}"
+        )
+    return spec, variant
