@@ -56,7 +56,9 @@ def main() -> None:
         policy = (
             PIDAutopilot(agent_hz=env.task.agent_hz) if aircraft == "c172p" else C172xAutopilot(env)
         )
-        results = [summarize(fly_episode(env, policy, seed)) for seed in seeds]
+        results = [
+            summarize(fly_episode(env, policy, seed, agent_hz=env.task.agent_hz)) for seed in seeds
+        ]
         env.close()
         rows.append((name, results))
     table = Table(title=f"'{args.task}' task with trim, seeds {seeds[0]}..{seeds[-1]}")

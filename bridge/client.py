@@ -5,8 +5,8 @@ spreads its instances evenly over them (rows in bridge-name order; it may span s
 on several machines, which then step in parallel), and steps all of them with one concurrent
 query per bridge: one round trip per vector step. Its autoreset is Gymnasium's next-step mode,
 as ``gymnasium.make_vec``'s local vector envs: the step after an episode ends resets that
-instance and returns its first observation with reward 0 and neither flag set. With the same seeds and actions it returns the
-same bits as the local vector env.
+instance and returns its first observation with reward 0 and neither flag set. With the same
+seeds and actions it returns the same bits as the local vector env.
 
 A bridge that disappears (its process killed) is noticed through liveliness, within
 milliseconds on one host: the call in flight, or the next one, raises :class:`BridgeLost`. With

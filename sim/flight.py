@@ -6,9 +6,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+import gymnasium as gym
 import numpy as np
-
-from sim.c172 import C172Env
 
 
 class Policy(Protocol):
@@ -35,16 +34,19 @@ class FlightLog:
 
 
 def fly_episode(
-    env: C172Env,
+    env: gym.Env,
     policy: Policy,
     seed: int,
+    agent_hz: float,
+    options: dict[str, Any] | None = None,
     on_step: Callable[[int], Any] | None = None,
 ) -> FlightLog:
-    """Reset ``env`` with ``seed`` and fly ``policy`` until the episode ends."""
+    """Reset ``env`` (a C172 env, local or bridged) with ``seed`` and ``options`` and fly
+    ``policy`` until the episode ends. ``agent_hz`` is the env's step rate."""
     if hasattr(policy, "reset"):
         policy.reset()
-    obs, _ = env.reset(seed=seed)
-    log = FlightLog(agent_hz=env.task.agent_hz)
+    obs, _ = env.reset(seed=seed, options=options)
+    log = FlightLog(agent_hz=agent_hz)
     while True:
         action = policy.act(obs, deterministic=True)
         obs, step_reward, terminated, truncated, info = env.step(action)

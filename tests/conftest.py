@@ -16,3 +16,14 @@ def make_env():
     yield make
     for env in envs:
         env.close()
+
+
+@pytest.fixture(scope="module")
+def router_endpoint():
+    """A real embedded router (a Python session in router mode) on a loopback port."""
+    from tests.bus import free_endpoint, start_router
+
+    endpoint = free_endpoint()
+    session = start_router(endpoint)
+    yield endpoint
+    session.close()

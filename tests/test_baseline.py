@@ -6,7 +6,9 @@ from sim.flight import fly_episode, summarize
 
 def test_pid_holds_the_seed_task_from_a_trimmed_start(make_env):
     env = make_env("hold-trimmed")
-    summary = summarize(fly_episode(env, PIDAutopilot(), seed=0), last_s=60.0)
+    summary = summarize(
+        fly_episode(env, PIDAutopilot(), seed=0, agent_hz=env.task.agent_hz), last_s=60.0
+    )
     assert summary["outcome"] == "time_limit"
     assert summary["duration_s"] == pytest.approx(180.0)
     assert summary["in_band_last_min_pct"] >= 90.0
@@ -15,7 +17,9 @@ def test_pid_holds_the_seed_task_from_a_trimmed_start(make_env):
 @pytest.mark.parametrize("seed", range(4))
 def test_pid_recovers_from_random_offsets(make_env, seed):
     env = make_env("hold", episode_s=180.0)  # +-300 ft, +-45 deg, +-10 kt, rolled and pitched
-    summary = summarize(fly_episode(env, PIDAutopilot(), seed=seed), last_s=60.0)
+    summary = summarize(
+        fly_episode(env, PIDAutopilot(), seed=seed, agent_hz=env.task.agent_hz), last_s=60.0
+    )
     assert summary["outcome"] == "time_limit"
     assert summary["in_band_last_min_pct"] >= 90.0
 
@@ -36,6 +40,6 @@ def test_pid_follows_a_new_target(make_env):
 
 def test_pid_is_deterministic_given_the_same_observations(make_env):
     env = make_env("hold")
-    first = fly_episode(env, PIDAutopilot(), seed=3)
-    second = fly_episode(env, PIDAutopilot(), seed=3)
+    first = fly_episode(env, PIDAutopilot(), seed=3, agent_hz=env.task.agent_hz)
+    second = fly_episode(env, PIDAutopilot(), seed=3, agent_hz=env.task.agent_hz)
     assert first.rewards == second.rewards

@@ -29,3 +29,9 @@ def test_baseline_bench_runs_both_controllers():
     out = bench("baseline.py", "--episodes", "1")
     assert "pid (c172p)" in out
     assert "c172x autopilot (c172x)" in out
+
+
+def test_bridge_throughput_bench_runs_local_and_bridged():
+    out = bench("bridge_throughput.py", "--sizes", "2", "--rounds", "1", "--seconds", "0.2")
+    assert "one bridge process" in out
+    assert "two bridge processes" in out

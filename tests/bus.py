@@ -1,0 +1,48 @@
+"""Helpers for tests that talk over a real Zenoh bus on loopback."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import time
+
+from bridge.session import open_session
+
+
+def free_endpoint() -> str:
+    """A TCP loopback endpoint on a port that was free a moment ago."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
+
+
+def start_router(endpoint: str):
+    return open_session("router", connect=[], listen=[endpoint])
+
+
+def start_bridge_process(router: str, name: str, count: int, *extra: str) -> subprocess.Popen:
+    """``skybridge bridge`` as its own process, connected to ``router``."""
+    command = [sys.executable, "-m", "sim.cli", "bridge", "--count", str(count), "--name", name]
+    return subprocess.Popen(
+        [*command, "--connect", router, *extra], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
+
+
+def stop(process: subprocess.Popen) -> None:
+    if process.poll() is None:
+        process.terminate()
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
+def wait_until(predicate, timeout: float = 10.0, interval: float = 0.02) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval)
+    return predicate()

@@ -1,0 +1,194 @@
+"""The bridge and its clients over real Zenoh sessions on TCP loopback."""
+
+from __future__ import annotations
+
+import dataclasses
+import queue
+import time
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import sim
+from bridge.client import BridgeError, BridgeRejected, RemoteEnv, RemoteVectorEnv
+from bridge.protocol import Control, Diagnostics, Keys, State, decode, encode
+from bridge.server import Bridge
+from bridge.session import open_session
+from bridge.sims import SIMS
+from sim.c172 import C172Env
+from tests.bus import wait_until
+
+SHORT_EPISODES_S = 3.0
+
+
+def matched_publisher(session, key: str):
+    """A publisher on ``key`` once the bridge's subscription has reached it (puts sent before
+    that are dropped by Zenoh, as on any pub/sub bus)."""
+    publisher = session.declare_publisher(key)
+    assert wait_until(lambda: publisher.matching_status.matching)
+    return publisher
+
+
+@pytest.fixture
+def hosted(router_endpoint):
+    """Start in-process bridges (each on its own peer session) and stop them afterwards."""
+    started = []
+
+    def host(name: str, count: int, speed: float | None = None, **task) -> Bridge:
+        spec = SIMS["c172"]
+        if task:
+            spec = dataclasses.replace(spec, make=lambda variant: C172Env(variant, **task))
+        session = open_session(connect=[router_endpoint])
+        bridge = Bridge(session, spec, "hold", count, name, "skybridge", speed=speed)
+        bridge.start()
+        started.append((bridge, session))
+        return bridge
+
+    yield host
+    for bridge, session in started:
+        bridge.close()
+        session.close()
+
+
+def test_lockstep_over_the_bus_is_bit_identical_to_the_local_vector_env(router_endpoint, hosted):
+    hosted("det", 3, episode_s=SHORT_EPISODES_S)
+    remote = RemoteVectorEnv("c172", 3, connect=[router_endpoint], bridges=["det"])
+    local = gym.make_vec(sim.C172_ENV_ID, 3, vectorization_mode="sync", episode_s=SHORT_EPISODES_S)
+    assert remote.observation_space == local.observation_space
+    assert remote.action_space == local.action_space
+    remote_obs, remote_info = remote.reset(seed=11)
+    local_obs, local_info = local.reset(seed=11)
+    np.testing.assert_array_equal(remote_obs, local_obs)
+    assert remote_info["target_heading_deg"].tolist() == local_info["target_heading_deg"].tolist()
+    rng = np.random.default_rng(5)
+    ends = 0
+    for _ in range(80):  # several episodes: exercises next-step autoreset on both
+        actions = rng.uniform(-0.5, 0.5, size=(3, 4)).astype(np.float32)
+        got = remote.step(actions)
+        want = local.step(actions)
+        for a, b in zip(got[:4], want[:4], strict=True):
+            np.testing.assert_array_equal(a, b)
+        ends += int(np.sum(got[2] | got[3]))
+    assert ends >= 6
+    remote.close()
+    local.close()
+
+
+def test_remote_env_round_trips_reset_pause_get_and_set(router_endpoint, hosted):
+    hosted("single", 2)
+    env = RemoteEnv("c172", bridge="single", instance=1, connect=[router_endpoint])
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(4, dtype=np.float32))
+    obs, info = env.reset(seed=3, options={"target": {"altitude_ft": 5000.0}})
+    assert info["target_altitude_ft"] == 5000.0
+    assert obs[9] == pytest.approx(5000.0 - obs[3], abs=0.01)
+    assert env.telemetry(["altitude_ft"])["altitude_ft"] == pytest.approx(float(obs[3]), abs=0.01)
+
+    assert env.pause(True) is True
+    before = env.telemetry()
+    with pytest.raises(BridgeError, match="paused"):
+        env.step(np.zeros(4, dtype=np.float32))
+    assert env.telemetry() == before  # nothing moved while paused
+    assert env.pause(False) is False
+    env.step(np.array([0.0, 0.0, 0.0, 0.5], dtype=np.float32))
+    assert env.telemetry()["time_s"] > before["time_s"]
+
+    placed = env.set_pose(altitude_ft=3000.0, heading_deg=90.0)
+    assert placed["altitude_ft"] == pytest.approx(3000.0, abs=0.5)
+    assert placed["heading_true_deg"] == pytest.approx(90.0, abs=1e-6)
+    with pytest.raises(BridgeRejected, match="unknown_field"):
+        env.telemetry(["warp_factor"])
+    with pytest.raises(BridgeRejected, match="invalid"):
+        env.set_pose(altitude_ft=-50.0)
+    with pytest.raises(BridgeRejected, match="altitude_ft"):
+        env.reset(options={"target": {"altitude_ft": "high"}})
+    env.close()
+
+
+def test_remote_env_passes_gymnasium_check_env(router_endpoint, hosted):
+    hosted("checked", 1)
+    env = RemoteEnv("c172", bridge="checked", connect=[router_endpoint])
+    check_env(env)
+    env.close()
+
+
+def test_stable_baselines3_trains_on_remote_env_unchanged(router_endpoint, hosted):
+    from stable_baselines3 import PPO
+
+    hosted("sb3", 1, episode_s=SHORT_EPISODES_S)
+    env = RemoteEnv("c172", bridge="sb3", connect=[router_endpoint])
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0, device="cpu")
+    model.learn(total_timesteps=128)
+    action, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
+    assert env.action_space.contains(action)
+    env.close()
+
+
+def test_realtime_runs_at_the_commanded_speed_and_takes_controls(router_endpoint, hosted):
+    bridge = hosted("rt", 1, speed=4.0)
+    session = open_session(connect=[router_endpoint])
+    states: queue.Queue[State] = queue.Queue()
+    keys = Keys("c172", "rt")
+    sub = session.declare_subscriber(
+        keys.instance_verb(0, "state"), lambda s: states.put(decode(s.payload.to_bytes(), State))
+    )
+    first = states.get(timeout=5)
+    while not states.empty():
+        first = states.get()
+    wall_start = time.monotonic()
+    time.sleep(2.0)
+    while not states.empty():
+        last = states.get()
+    wall = time.monotonic() - wall_start
+    sim_s = last.telemetry["time_s"] - first.telemetry["time_s"]
+    assert sim_s / wall == pytest.approx(4.0, rel=0.10)
+
+    ctrl = matched_publisher(session, keys.instance_verb(0, "ctrl"))
+    ctrl.put(encode(Control(action=[1.0, 0.0, 0.0, 0.5])))
+    assert wait_until(lambda: bridge.diagnostics().accepted_ctrl == 1)
+    time.sleep(0.5)
+    assert bridge.diagnostics().accepted_ctrl == 1
+    roll = states.get(timeout=5)
+    while not states.empty():
+        roll = states.get()
+    assert roll.telemetry["roll_rate_dps"] > 5.0  # full right aileron rolls right
+
+    env = RemoteEnv("c172", bridge="rt", connect=[router_endpoint])
+    assert env.pause(True)
+    frozen = env.telemetry()["time_s"]
+    time.sleep(0.3)
+    assert env.telemetry()["time_s"] == frozen
+    with pytest.raises(BridgeError, match="realtime"):
+        env.step(np.zeros(4, dtype=np.float32))
+    env.close()
+    sub.undeclare()
+    session.close()
+
+
+def test_invalid_ctrl_puts_are_dropped_and_counted(router_endpoint, hosted):
+    bridge = hosted("ctrl", 1, speed=1.0)
+    session = open_session(connect=[router_endpoint])
+    keys = Keys("c172", "ctrl")
+    diagnostics: queue.Queue[Diagnostics] = queue.Queue()
+    sub = session.declare_subscriber(
+        keys.verb("diagnostics"),
+        lambda s: diagnostics.put(decode(s.payload.to_bytes(), Diagnostics)),
+    )
+    for payload in (
+        b"nonsense",
+        b'{"action": [1, 2]}',
+        b'{"action": [NaN, 0, 0, 0]}',
+        b'{"act": [0,0,0,0]}',
+    ):
+        session.put(keys.instance_verb(0, "ctrl"), payload)
+    session.put(keys.instance_verb(7, "ctrl"), encode(Control(action=[0.0, 0.0, 0.0, 0.0])))
+    report = diagnostics.get(timeout=5)
+    while report.dropped_ctrl < 5:
+        report = diagnostics.get(timeout=5)
+    assert report.dropped_ctrl == 5
+    assert report.accepted_ctrl == 0
+    assert bridge._controls[0] == [0.0, 0.0, 0.0, 0.0]
+    sub.undeclare()
+    session.close()

@@ -1,0 +1,112 @@
+"""Bridges as separate processes: spanning several, and losing one to kill -9."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import sim
+from bridge.client import BridgeLost, RemoteVectorEnv
+from tests.bus import start_bridge_process, stop
+
+CRUISE = np.array([0.0, 0.0, 0.0, 0.5], dtype=np.float32)
+
+
+@pytest.fixture
+def processes():
+    started = []
+
+    def start(router: str, name: str, count: int):
+        process = start_bridge_process(router, name, count)
+        started.append(process)
+        return process
+
+    yield start
+    for process in started:
+        stop(process)
+
+
+def test_one_vector_env_spans_two_bridge_processes(router_endpoint, processes):
+    processes(router_endpoint, "span-a", 2)
+    processes(router_endpoint, "span-b", 3)
+    remote = RemoteVectorEnv(
+        "c172", 4, connect=[router_endpoint], bridges=["span-a", "span-b"], discover_timeout=30
+    )
+    assert remote.bridges == ["span-a", "span-b"]
+    local = gym.make_vec(sim.C172_ENV_ID, 4, vectorization_mode="sync")
+    np.testing.assert_array_equal(remote.reset(seed=2)[0], local.reset(seed=2)[0])
+    actions = np.tile(CRUISE, (4, 1))
+    for _ in range(20):
+        np.testing.assert_array_equal(remote.step(actions)[0], local.step(actions)[0])
+    remote.close()
+    local.close()
+
+
+def test_kill_9_of_a_bridge_raises_bridge_lost_within_a_second(router_endpoint, processes):
+    process = processes(router_endpoint, "doomed", 2)
+    env = RemoteVectorEnv(
+        "c172", 2, connect=[router_endpoint], bridges=["doomed"], discover_timeout=30
+    )
+    env.reset(seed=0)
+    env.step(np.tile(CRUISE, (2, 1)))
+    killed_at = time.monotonic()
+    os.kill(process.pid, signal.SIGKILL)
+    lost = None
+    for _ in range(1000):  # keeps stepping until the loss shows
+        try:
+            env.step(np.tile(CRUISE, (2, 1)))
+        except BridgeLost as exc:
+            lost = exc
+            break
+    assert lost is not None
+    assert lost.bridge == "doomed"
+    assert time.monotonic() - killed_at < 1.0
+    with pytest.raises(BridgeLost):
+        env.step(np.tile(CRUISE, (2, 1)))
+    env.close()
+
+
+def test_wait_true_carries_on_when_the_bridge_comes_back(router_endpoint, processes):
+    first = processes(router_endpoint, "phoenix", 2)
+    env = RemoteVectorEnv(
+        "c172",
+        2,
+        connect=[router_endpoint],
+        bridges=["phoenix"],
+        wait=True,
+        wait_timeout=60,
+        discover_timeout=30,
+    )
+    env.reset(seed=0)
+    before, *_ = env.step(np.tile(CRUISE, (2, 1)))
+    os.kill(first.pid, signal.SIGKILL)
+    first.wait()
+    processes(router_endpoint, "phoenix", 2)
+    obs, rewards, terminated, truncated, infos = env.step(np.tile(CRUISE, (2, 1)))
+    assert truncated.all()
+    assert not terminated.any()
+    assert infos["bridge_restarted"].all()
+    np.testing.assert_array_equal(obs, before)  # the last observation the lost episode had
+    obs, rewards, terminated, truncated, _ = env.step(np.tile(CRUISE, (2, 1)))  # autoreset
+    assert not (terminated | truncated).any()
+    assert rewards.tolist() == [0.0, 0.0]
+    env.step(np.tile(CRUISE, (2, 1)))
+    env.close()
+
+
+def test_bridge_command_rejects_bad_input_clearly(router_endpoint):
+    for args, message in (
+        (["--sim", "zeppelin"], "unknown sim"),
+        (["--count", "0"], "count"),
+        (["--sim", "c172:loop"], "variant"),
+    ):
+        process = start_bridge_process(router_endpoint, "bad", 1, *args)
+        _, err = process.communicate(timeout=60)
+        assert process.returncode == 2
+        assert message in err.decode()
+        assert "Traceback" not in err.decode()
