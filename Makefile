@@ -23,6 +23,7 @@ format: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/env_throughput.py
 	$(BIN)/python bench/baseline.py
+	$(BIN)/python bench/bridge_throughput.py
 
 # The CPU build of PyTorch goes in first, pinned: an unpinned torch would pull a CUDA build.
 $(STAMP): pyproject.toml
