@@ -116,6 +116,7 @@ class Bus:
         self._owns_session = session is None
         self.session = session if session is not None else open_session(connect=connect)
         self._alive: set[str] = set()
+        self._queriers: dict[str, zenoh.Querier] = {}  # declared once per key: cheaper gets
         self._changed = threading.Condition()
         self._tokens = self.session.liveliness().declare_subscriber(
             Keys(sim, "*", prefix).base, self._on_token, history=True
@@ -185,9 +186,7 @@ class Bus:
                 bridge,
                 None
                 if bridge not in alive
-                else self.session.get(
-                    key, payload=None if request is None else encode(request), timeout=self.timeout
-                ),
+                else self._querier(key).get(payload=None if request is None else encode(request)),
             )
             for bridge, key, request in calls
         ]
@@ -205,6 +204,12 @@ class Bus:
                     raise result
         return results
 
+    def _querier(self, key: str) -> zenoh.Querier:
+        querier = self._queriers.get(key)
+        if querier is None:
+            querier = self._queriers[key] = self.session.declare_querier(key, timeout=self.timeout)
+        return querier
+
     def _collect(self, bridge: str, handler: Any, reply_type: type[Message]) -> Any:
         replies = list(handler)  # one reply, then the query finishes
         reply = replies[-1] if replies else None
@@ -220,6 +225,9 @@ class Bus:
 
     def close(self) -> None:
         self._tokens.undeclare()
+        for querier in self._queriers.values():
+            querier.undeclare()
+        self._queriers.clear()
         if self._owns_session:
             self.session.close()
 
