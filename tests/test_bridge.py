@@ -171,23 +171,25 @@ def test_invalid_ctrl_puts_are_dropped_and_counted(router_endpoint, hosted):
     bridge = hosted("ctrl", 1, speed=1.0)
     session = open_session(connect=[router_endpoint])
     keys = Keys("c172", "ctrl")
-    diagnostics: queue.Queue[Diagnostics] = queue.Queue()
+    reports: list[Diagnostics] = []
     sub = session.declare_subscriber(
         keys.verb("diagnostics"),
-        lambda s: diagnostics.put(decode(s.payload.to_bytes(), Diagnostics)),
+        lambda s: reports.append(decode(s.payload.to_bytes(), Diagnostics)),
     )
+    ctrl = matched_publisher(session, keys.instance_verb(0, "ctrl"))
     for payload in (
         b"nonsense",
         b'{"action": [1, 2]}',
         b'{"action": [NaN, 0, 0, 0]}',
         b'{"act": [0,0,0,0]}',
     ):
-        session.put(keys.instance_verb(0, "ctrl"), payload)
-    session.put(keys.instance_verb(7, "ctrl"), encode(Control(action=[0.0, 0.0, 0.0, 0.0])))
-    report = diagnostics.get(timeout=5)
-    while report.dropped_ctrl < 5:
-        report = diagnostics.get(timeout=5)
-    assert report.dropped_ctrl == 5
+        ctrl.put(payload)
+    stray = matched_publisher(session, keys.instance_verb(7, "ctrl"))
+    stray.put(encode(Control(action=[0.0, 0.0, 0.0, 0.0])))
+    assert wait_until(lambda: bridge.diagnostics().dropped_ctrl == 5)
+    # ... and the count goes out on the diagnostics key within its one-second period
+    assert wait_until(lambda: any(r.dropped_ctrl == 5 for r in reports), timeout=5.0)
+    report = reports[-1]
     assert report.accepted_ctrl == 0
     assert bridge._controls[0] == [0.0, 0.0, 0.0, 0.0]
     sub.undeclare()
