@@ -7,7 +7,7 @@ episodes with the same actions; rounds alternate local / bridged and the ratio q
 median of the per-round ratios. Also measured: one vector env spanning two bridge processes
 (each hosting N/2), which lets the two cores step in parallel: what the bus can gain.
 
-    python bench/bridge_throughput.py [--sizes 1 4 16 64] [--rounds 5] [--seconds 1.5]
+    python bench/bridge_throughput.py [--sizes 1 4 16 64] [--rounds 5] [--seconds 1.5] [--router EP]
 """
 
 from __future__ import annotations
@@ -27,22 +27,10 @@ import sim
 from bridge.client import RemoteVectorEnv
 from bridge.session import open_session
 
-ROUTER = "tcp/127.0.0.1:17517"
 
-
-def start_bridge(name: str, count: int) -> subprocess.Popen:
-    command = [
-        sys.executable,
-        "-m",
-        "sim.cli",
-        "bridge",
-        "--count",
-        str(count),
-        "--name",
-        name,
-        "--connect",
-        ROUTER,
-    ]
+def start_bridge(router: str, name: str, count: int) -> subprocess.Popen:
+    command = [sys.executable, "-m", "sim.cli", "bridge", "--count", str(count), "--name", name]
+    command += ["--connect", router]
     return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
@@ -93,24 +81,33 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 4, 16, 64])
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--seconds", type=float, default=1.5, help="per loop per round")
+    parser.add_argument("--router", default="tcp/127.0.0.1:17517", help="where the router listens")
     args = parser.parse_args()
+    router_endpoint = args.router
     biggest = max(args.sizes)
     with ExitStack() as stack:
-        router = open_session("router", connect=[], listen=[ROUTER])
+        router = open_session("router", connect=[], listen=[router_endpoint])
         stack.callback(router.close)
-        bridges = [start_bridge("bench-a", biggest), start_bridge("bench-b", max(1, biggest // 2))]
+        bridges = [
+            start_bridge(router_endpoint, "bench-a", biggest),
+            start_bridge(router_endpoint, "bench-b", max(1, biggest // 2)),
+        ]
         for process in bridges:
             stack.callback(process.wait, 10)
             stack.callback(process.terminate)
 
         def one_bridge(n: int) -> RemoteVectorEnv:
             return RemoteVectorEnv(
-                "c172", n, connect=[ROUTER], bridges=["bench-a"], discover_timeout=30
+                "c172", n, connect=[router_endpoint], bridges=["bench-a"], discover_timeout=30
             )
 
         def two_bridges(n: int) -> RemoteVectorEnv:  # half on each: the two step in parallel
             return RemoteVectorEnv(
-                "c172", n, connect=[ROUTER], bridges=["bench-a", "bench-b"], discover_timeout=30
+                "c172",
+                n,
+                connect=[router_endpoint],
+                bridges=["bench-a", "bench-b"],
+                discover_timeout=30,
             )
 
         print(

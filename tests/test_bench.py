@@ -4,6 +4,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from tests.bus import free_endpoint
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -32,6 +34,16 @@ def test_baseline_bench_runs_both_controllers():
 
 
 def test_bridge_throughput_bench_runs_local_and_bridged():
-    out = bench("bridge_throughput.py", "--sizes", "2", "--rounds", "1", "--seconds", "0.2")
+    out = bench(
+        "bridge_throughput.py",
+        "--sizes",
+        "2",
+        "--rounds",
+        "1",
+        "--seconds",
+        "0.2",
+        "--router",
+        free_endpoint(),
+    )
     assert "one bridge process" in out
     assert "two bridge processes" in out
