@@ -17,6 +17,7 @@ on: the lost instances report ``truncated`` (``info["bridge_restarted"]``) and a
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -289,7 +290,10 @@ class RemoteEnv(gym.Env):
         return np.asarray(reply.observations[0], dtype=self.observation_space.dtype), reply.infos[0]
 
     def step(self, action: Any):
-        row = np.asarray(action, dtype=np.float64).tolist()
+        values = np.asarray(action, dtype=np.float64)
+        if not np.isfinite(values).all():
+            raise ValueError(f"action must be finite, got {values.tolist()}")
+        row = values.tolist()
         try:
             reply = self._call("step", StepRequest(actions=[row]), StepReply)
         except BridgeError as exc:
@@ -346,7 +350,9 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.bus = Bus(sim, connect, prefix, timeout, session)
         try:
-            self._plan = self._allocate(self.bus.discover(bridges, discover_timeout), num_envs)
+            self._plan = self._allocate(
+                self._discover(bridges, num_envs, discover_timeout), num_envs
+            )
         except BaseException:
             self.bus.close()
             raise
@@ -361,6 +367,22 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
             self.observation_space.shape, dtype=self.single_observation_space.dtype
         )
         self._started = False
+
+    def _discover(
+        self, bridges: Sequence[str] | None, num_envs: int, timeout: float
+    ) -> list[BridgeInfo]:
+        """The bridges to use: the named ones, or those seen until they hold ``num_envs``
+        instances (bridges starting together appear one by one) or ``timeout`` passes."""
+        deadline = time.monotonic() + timeout
+        infos = self.bus.discover(bridges, timeout)
+        while not bridges and sum(info.count for info in infos) < num_envs:
+            seen = {info.bridge for info in infos}
+            if not self.bus.wait_for(
+                lambda alive, seen=seen: alive - seen, deadline - time.monotonic()
+            ):
+                break  # _allocate says how many there are
+            infos = self.bus.discover(None, max(0.0, deadline - time.monotonic()))
+        return infos
 
     def _allocate(
         self, infos: list[BridgeInfo], num_envs: int

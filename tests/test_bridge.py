@@ -194,3 +194,31 @@ def test_invalid_ctrl_puts_are_dropped_and_counted(router_endpoint, hosted):
     assert bridge._controls[0] == [0.0, 0.0, 0.0, 0.0]
     sub.undeclare()
     session.close()
+
+
+def test_vector_env_waits_for_enough_instances_across_late_bridges(router_endpoint, hosted):
+    hosted("early", 1)
+
+    def late_start():
+        time.sleep(0.5)
+        hosted("late", 2)
+
+    import threading
+
+    starter = threading.Thread(target=late_start)
+    starter.start()
+    env = RemoteVectorEnv("c172", 3, connect=[router_endpoint], discover_timeout=20)
+    starter.join()
+    assert sorted(env.bridges) == ["early", "late"]
+    assert env.reset(seed=0)[0].shape == (3, 11)
+    env.close()
+
+
+def test_too_few_instances_is_a_clear_error(router_endpoint, hosted):
+    hosted("small", 1)
+    with pytest.raises(ValueError, match="asked for 5 instances"):
+        RemoteVectorEnv("c172", 5, connect=[router_endpoint], bridges=["small"])
+    with pytest.raises(LookupError, match="not found"):
+        RemoteVectorEnv(
+            "c172", 1, connect=[router_endpoint], bridges=["absent"], discover_timeout=0.5
+        )
