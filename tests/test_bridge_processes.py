@@ -110,3 +110,23 @@ def test_bridge_command_rejects_bad_input_clearly(router_endpoint):
         assert process.returncode == 2
         assert message in err.decode()
         assert "Traceback" not in err.decode()
+
+
+def test_router_command_reports_a_busy_or_bad_endpoint(router_endpoint):
+    import subprocess
+    import sys
+
+    for endpoint, message in (
+        (router_endpoint, "Address already in use"),
+        ("nonsense", "Endpoints must be"),
+    ):
+        result = subprocess.run(
+            [sys.executable, "-m", "sim.cli", "router", "--listen", endpoint],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        )
+        assert result.returncode == 2
+        assert message in " ".join(result.stderr.split())
+        assert "Traceback" not in result.stderr
