@@ -146,10 +146,11 @@ def test_realtime_runs_at_the_commanded_speed_and_takes_controls(router_endpoint
     assert sim_s / wall == pytest.approx(4.0, rel=0.10)
 
     ctrl = matched_publisher(session, keys.instance_verb(0, "ctrl"))
-    ctrl.put(encode(Control(action=[1.0, 0.0, 0.0, 0.5])))
-    assert wait_until(lambda: bridge.diagnostics().accepted_ctrl == 1)
+    ctrl.put(encode(Control(action=[-1.0, 0.0, 0.0, 0.5])))
+    ctrl.put(encode(Control(action=[1.0, 0.0, 0.0, 0.5])))  # the latest wins
+    assert wait_until(lambda: bridge.diagnostics().accepted_ctrl == 2)
+    assert bridge._controls[0] == [1.0, 0.0, 0.0, 0.5]
     time.sleep(0.5)
-    assert bridge.diagnostics().accepted_ctrl == 1
     roll = states.get(timeout=5)
     while not states.empty():
         roll = states.get()
