@@ -90,6 +90,7 @@ class Bridge:
         self.speed, self.seed = speed, seed
         self.envs = [spec.make(variant) for _ in range(count)]
         self.telemetry_fields = tuple(spec.telemetry(self.envs[0]))
+        self._action_size = int(np.prod(self.envs[0].action_space.shape))
         self._needs_reset = [True] * count
         self._paused = [False] * count
         self._episodes = [0] * count
@@ -308,12 +309,14 @@ class Bridge:
     # -- the instances --------------------------------------------------------------------------
 
     def _check_action(self, action: list[float]) -> None:
+        if len(action) != self._action_size:
+            raise ProtocolError(
+                "bad_shape", f"an action has {self._action_size} values, got {len(action)}"
+            )
         try:
             self.spec.validate_action(self.envs[0], action)
         except ValueError as exc:
-            raise ProtocolError(
-                "bad_shape" if "shape" in str(exc) else "invalid_value", str(exc)
-            ) from None
+            raise ProtocolError("invalid_value", str(exc)) from None
 
     def _reset_one(self, i: int, seed: int | None, options: dict[str, Any] | None):
         try:

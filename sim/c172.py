@@ -52,7 +52,15 @@ import gymnasium as gym
 import numpy as np
 
 from sim.fdm import FPS_PER_KT, FlightDynamics, InitialState
-from sim.tasks import C172Task, Target, make_task, replace_nested, reward, wrap_degrees
+from sim.tasks import (
+    C172Task,
+    Target,
+    is_finite_number,
+    make_task,
+    replace_nested,
+    reward,
+    wrap_degrees,
+)
 
 OBSERVATION_FIELDS: tuple[str, ...] = (
     "roll_rate",
@@ -237,12 +245,13 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
             run()
         self._steps += 1
 
-        if self._schedule and self._schedule[0][0] <= self._steps:
-            while self._schedule and self._schedule[0][0] <= self._steps:
-                self._target = self._schedule.pop(0)[1]
-            info = {**self._target_info(), "target_changed": True}
-        else:
-            info = self._target_info()
+        changed = False
+        while self._schedule and self._schedule[0][0] <= self._steps:
+            self._target = self._schedule.pop(0)[1]
+            changed = True
+        info = self._target_info()
+        if changed:
+            info["target_changed"] = True
         state = self._read_state()
 
         failure = self._failure(state)
@@ -297,11 +306,7 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
         if unknown:
             raise ValueError(f"unknown pose fields {sorted(unknown)}; expected {POSE_FIELDS}")
         for name, value in pose.items():
-            if (
-                isinstance(value, bool)
-                or not isinstance(value, int | float)
-                or not math.isfinite(value)
-            ):
+            if not is_finite_number(value):
                 raise ValueError(f"pose field {name} must be a finite number, got {value!r}")
         now = self.telemetry()
         current = {

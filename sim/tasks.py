@@ -22,11 +22,16 @@ Turbulence = Literal["none", "light", "moderate", "severe"]
 TURBULENCE_LEVELS: tuple[str, ...] = get_args(Turbulence)
 
 
+def is_finite_number(value: Any) -> bool:
+    """An int or float (not a bool) that is neither NaN nor infinite."""
+    return not isinstance(value, bool) and isinstance(value, int | float) and math.isfinite(value)
+
+
 def _check_range(obj: Any, name: str, low: float, high: float) -> None:
     """Require field ``name`` (a number, or a tuple of numbers) to be finite and in [low, high]."""
     value = getattr(obj, name)
     for v in value if isinstance(value, tuple) else (value,):
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        if not is_finite_number(v):
             raise ValueError(f"{type(obj).__name__}.{name} must be finite numbers, got {value!r}")
         if not low <= v <= high:
             raise ValueError(

@@ -98,6 +98,8 @@ def test_remote_env_round_trips_reset_pause_get_and_set(router_endpoint, hosted)
     placed = env.set_pose(altitude_ft=3000.0, heading_deg=90.0)
     assert placed["altitude_ft"] == pytest.approx(3000.0, abs=0.5)
     assert placed["heading_true_deg"] == pytest.approx(90.0, abs=1e-6)
+    with pytest.raises(BridgeRejected, match="bad_shape"):
+        env.step(np.zeros(3, dtype=np.float32))
     with pytest.raises(BridgeRejected, match="unknown_field"):
         env.telemetry(["warp_factor"])
     with pytest.raises(BridgeRejected, match="invalid"):
