@@ -42,6 +42,8 @@ from bridge.protocol import (
     ResetRequest,
     SetPoseReply,
     SetPoseRequest,
+    SetTargetReply,
+    SetTargetRequest,
     SpaceSpec,
     StepReply,
     StepRequest,
@@ -308,6 +310,13 @@ class RemoteEnv(gym.Env):
 
     def set_pose(self, **pose: float) -> dict[str, Any]:
         return self._call("set", SetPoseRequest(**pose), SetPoseReply).values[0]
+
+    def set_target(
+        self, heading_deg: float | None = None, altitude_ft: float | None = None
+    ) -> dict[str, float]:
+        """Command a new target now; returns the whole target commanded."""
+        request = SetTargetRequest(heading_deg=heading_deg, altitude_ft=altitude_ft)
+        return self._call("target", request, SetTargetReply).targets[0]
 
     def pause(self, paused: bool = True) -> bool:
         return self._call("pause", PauseRequest(paused=paused), PauseReply).paused[0]

@@ -13,9 +13,18 @@ Key layout under a prefix (default ``skybridge``), for a bridge named ``B`` host
                                   step, reset, pause, get, set, info
     <prefix>/S/B/diagnostics      publication: counters (dropped ctrl puts, rejected queries)
     <prefix>/S/B/<i>              liveliness token of instance i (0-based)
-    <prefix>/S/B/<i>/<verb>       queries for instance i alone: step, reset, pause, get, set
+    <prefix>/S/B/<i>/<verb>       queries for instance i alone: step, reset, pause, get, set,
+                                  target
     <prefix>/S/B/<i>/state        publication: instance i's telemetry after every step
+    <prefix>/S/B/<i>/event        publication: episode start / end, target change, pause, pose
     <prefix>/S/B/<i>/ctrl         subscription: real-time controls for instance i (latest wins)
+
+and for an agent named ``A`` (the trainer or the autopilot service)::
+
+    <prefix>/agent/A              liveliness token of the agent
+    <prefix>/agent/A/target       subscription: a new target for the aircraft the agent flies
+    <prefix>/agent/A/status       publication: what the autopilot is doing (a few times a second)
+    <prefix>/agent/A/metrics      publication: training figures after every update
 
 A query is answered with exactly one reply: the ``*Reply`` message, or an error reply
 (:class:`ErrorReply`, sent with Zenoh's ``reply_err``).
@@ -41,7 +50,7 @@ Index = Annotated[int, Meta(ge=0, lt=1 << 16)]
 Seed = Annotated[int, Meta(ge=0, le=(1 << 63) - 1)]
 Name = Annotated[str, Meta(pattern=r"^[A-Za-z0-9_.-]{1,64}$")]
 
-QUERY_VERBS = ("step", "reset", "pause", "get", "set")
+QUERY_VERBS = ("step", "reset", "pause", "get", "set", "target")
 BRIDGE_VERBS = (*QUERY_VERBS, "info")
 _CHUNK = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
@@ -130,6 +139,22 @@ class SetPoseReply(Message):
     values: list[dict[str, Any]]
 
 
+Heading = Annotated[float, Meta(ge=0.0, le=360.0)]
+Altitude = Annotated[float, Meta(ge=0.0, le=20_000.0)]
+
+
+class SetTargetRequest(Message):
+    """Command a new target now; the fields not given keep their value."""
+
+    heading_deg: Heading | None = None
+    altitude_ft: Altitude | None = None
+    instances: list[Index] | None = None
+
+
+class SetTargetReply(Message):
+    targets: list[dict[str, float]]
+
+
 class Control(Message):
     """A real-time control put on an instance's ``ctrl`` key: the action held until the next."""
 
@@ -178,6 +203,25 @@ class State(Message):
     telemetry: dict[str, Any]
 
 
+EventKind = Literal["episode_start", "episode_end", "target_change", "pause", "resume", "pose"]
+
+
+class Event(Message):
+    """Something a recording should mark, published on an instance's ``event`` key.
+
+    ``detail`` says more: the reason an episode ended (``time_limit``, ``ground_contact``, ...),
+    the new target as ``"heading_deg=164 altitude_ft=6000"``, or the empty string.
+    """
+
+    bridge: str
+    instance: int
+    episode: int
+    step: int
+    stamp_ns: int
+    kind: EventKind
+    detail: str = ""
+
+
 class Diagnostics(Message):
     """Published every second on the bridge's ``diagnostics`` key. ``busy_s`` is the total
     time spent serving queries: its growth against the wall clock is the bridge's load."""
@@ -189,6 +233,49 @@ class Diagnostics(Message):
     dropped_ctrl: int
     busy_s: float
     last_error: str
+
+
+class AgentTarget(Message):
+    """A put on an agent's ``target`` key: the autopilot flies the new target from now on."""
+
+    heading_deg: Heading | None = None
+    altitude_ft: Altitude | None = None
+
+
+class AgentStatus(Message):
+    """Published by the autopilot service on its ``status`` key."""
+
+    agent: str
+    policy: str
+    mode: Literal["autopilot", "paused", "stopped"]
+    sim: str
+    bridge: str
+    instance: int
+    episode: int
+    step: int
+    stamp_ns: int
+    target_heading_deg: float
+    target_altitude_ft: float
+    altitude_error_ft: float
+    heading_error_deg: float
+    in_band: bool
+
+
+class TrainingMetrics(Message):
+    """Published by a trainer on its ``metrics`` key after every update. Figures over the
+    episodes that ended since the previous update are NaN-free: ``None`` when none ended."""
+
+    agent: str
+    algo: str
+    update: int
+    global_step: int
+    stamp_ns: int
+    steps_per_s: float
+    episodes: int
+    mean_return: float | None
+    mean_length: float | None
+    in_band_pct: float | None
+    losses: dict[str, float]
 
 
 ERROR_CODES = {
@@ -216,11 +303,17 @@ MESSAGES: tuple[type[Message], ...] = (
     GetReply,
     SetPoseRequest,
     SetPoseReply,
+    SetTargetRequest,
+    SetTargetReply,
     Control,
     ErrorReply,
     BridgeInfo,
     State,
+    Event,
     Diagnostics,
+    AgentTarget,
+    AgentStatus,
+    TrainingMetrics,
 )
 # The request each query verb takes, and the reply it gives.
 REQUESTS: dict[str, type[Message]] = {
@@ -229,6 +322,7 @@ REQUESTS: dict[str, type[Message]] = {
     "pause": PauseRequest,
     "get": GetRequest,
     "set": SetPoseRequest,
+    "target": SetTargetRequest,
 }
 
 M = TypeVar("M", bound=Message)
@@ -298,6 +392,8 @@ class Keys:
 
     def __post_init__(self) -> None:
         check_name("sim", self.sim)
+        if self.sim == "agent":
+            raise ValueError("'agent' names the agents' keys, not a sim")
         if self.bridge != "*":
             check_name("bridge", self.bridge)
         for part in self.prefix.split("/"):
@@ -317,5 +413,36 @@ class Keys:
         return f"{self.base}/{index}"
 
     def instance_verb(self, index: int, verb: str) -> str:
-        """One instance's query key, or its ``state`` / ``ctrl`` key."""
+        """One instance's query key, or its ``state`` / ``event`` / ``ctrl`` key."""
         return f"{self.base}/{index}/{verb}"
+
+
+@dataclass(frozen=True)
+class AgentKeys:
+    """The key expressions of one agent (trainer or autopilot), or with ``agent="*"`` of all."""
+
+    agent: str = "*"
+    prefix: str = DEFAULT_PREFIX
+
+    def __post_init__(self) -> None:
+        if self.agent != "*":
+            check_name("agent", self.agent)
+        for part in self.prefix.split("/"):
+            check_name("prefix part", part)
+
+    @property
+    def base(self) -> str:
+        """The agent's liveliness token; its keys sit under it."""
+        return f"{self.prefix}/agent/{self.agent}"
+
+    @property
+    def target(self) -> str:
+        return f"{self.base}/target"
+
+    @property
+    def status(self) -> str:
+        return f"{self.base}/status"
+
+    @property
+    def metrics(self) -> str:
+        return f"{self.base}/metrics"

@@ -28,6 +28,8 @@ from bridge.protocol import (
     BridgeInfo,
     Control,
     Diagnostics,
+    Event,
+    EventKind,
     GetReply,
     GetRequest,
     Keys,
@@ -38,6 +40,8 @@ from bridge.protocol import (
     ResetRequest,
     SetPoseReply,
     SetPoseRequest,
+    SetTargetReply,
+    SetTargetRequest,
     SpaceSpec,
     State,
     StepReply,
@@ -49,6 +53,10 @@ from bridge.sims import SimSpec
 
 log = logging.getLogger(__name__)
 _JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+def _describe(values: dict[str, float]) -> str:
+    return " ".join(f"{name}={value:g}" for name, value in values.items())
 
 
 def space_spec(space: gym.Space) -> SpaceSpec:
@@ -116,6 +124,10 @@ class Bridge:
             s.declare_publisher(keys.instance_verb(i, "state"), encoding=_JSON)
             for i in range(self.count)
         ]
+        self._event_pubs = [
+            s.declare_publisher(keys.instance_verb(i, "event"), encoding=_JSON)
+            for i in range(self.count)
+        ]
         for i, pub in enumerate(self._state_pubs):
             self._listened[i] = pub.matching_status.matching
             self._declared.append(pub.declare_matching_listener(self._on_matching(i)))
@@ -124,6 +136,7 @@ class Bridge:
             s.declare_queryable(f"{keys.base}/**", self._inbox.put),
             s.declare_subscriber(keys.instance_verb("*", "ctrl"), self._on_ctrl),
             *self._state_pubs,
+            *self._event_pubs,
             self._diagnostics_pub,
         ]
         # Tokens last: a client that sees them can use everything above.
@@ -270,7 +283,9 @@ class Bridge:
     def _pause(self, request: PauseRequest, targets: list[int]) -> PauseReply:
         with self._lock:
             for i in targets:
-                self._paused[i] = request.paused
+                if self._paused[i] != request.paused:
+                    self._paused[i] = request.paused
+                    self._publish_event(i, "pause" if request.paused else "resume")
             return PauseReply(paused=[self._paused[i] for i in targets])
 
     def _get(self, request: GetRequest, targets: list[int]) -> GetReply:
@@ -302,9 +317,32 @@ class Bridge:
                     self.spec.set_pose(self.envs[i], pose)
                 except ValueError as exc:
                     raise ProtocolError("invalid_value", str(exc)) from None
+                self._publish_event(i, "pose", _describe(pose))
                 self._publish_state(i)
                 values.append(self.spec.telemetry(self.envs[i]))
         return SetPoseReply(values=values)
+
+    def _target(self, request: SetTargetRequest, targets: list[int]) -> SetTargetReply:
+        target = {
+            name: value
+            for name in self.spec.target_fields
+            if (value := getattr(request, name, None)) is not None
+        }
+        if not target:
+            raise ProtocolError("invalid", f"give at least one of {list(self.spec.target_fields)}")
+        with self._lock:
+            for i in targets:
+                if self._needs_reset[i]:
+                    raise ProtocolError("not_reset", f"instance {i} needs a reset")
+            commanded = []
+            for i in targets:
+                try:
+                    now = self.spec.set_target(self.envs[i], target)
+                except ValueError as exc:
+                    raise ProtocolError("invalid_value", str(exc)) from None
+                self._publish_event(i, "target_change", _describe(now))
+                commanded.append(now)
+        return SetTargetReply(targets=commanded)
 
     # -- the instances --------------------------------------------------------------------------
 
@@ -326,6 +364,7 @@ class Bridge:
         self._needs_reset[i] = False
         self._episodes[i] += 1
         self._steps[i] = 0
+        self._publish_event(i, "episode_start", "" if seed is None else f"seed={seed}")
         self._publish_state(i)
         return obs, info
 
@@ -333,7 +372,12 @@ class Bridge:
         obs, reward, terminated, truncated, info = self.envs[i].step(np.asarray(action))
         self._needs_reset[i] = terminated or truncated
         self._steps[i] += 1
+        if info.get("target_changed") and self.spec.target_fields:
+            self._publish_event(i, "target_change", _describe(self.spec.target(self.envs[i])))
         self._publish_state(i)
+        if terminated or truncated:
+            reason = info.get("termination_reason") or info.get("truncation_reason") or ""
+            self._publish_event(i, "episode_end", reason)
         return obs, reward, terminated, truncated, info
 
     def _publish_state(self, i: int) -> None:
@@ -349,6 +393,18 @@ class Bridge:
             telemetry=self.spec.telemetry(self.envs[i]),
         )
         self._state_pubs[i].put(encode(state))
+
+    def _publish_event(self, i: int, kind: EventKind, detail: str = "") -> None:
+        event = Event(
+            bridge=self.keys.bridge,
+            instance=i,
+            episode=self._episodes[i],
+            step=self._steps[i],
+            stamp_ns=time.time_ns(),
+            kind=kind,
+            detail=detail,
+        )
+        self._event_pubs[i].put(encode(event))
 
     def _on_matching(self, i: int):
         def update(status: zenoh.MatchingStatus) -> None:

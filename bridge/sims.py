@@ -32,11 +32,22 @@ class SimSpec:
     # The action held in real time until the first ctrl put arrives.
     neutral_action: tuple[float, ...]
     pose_fields: tuple[str, ...] = ()
+    target_fields: tuple[str, ...] = ()
 
     def set_pose(self, env: gym.Env, pose: dict[str, float]) -> None:
         if not self.pose_fields:
             raise ValueError(f"sim {self.name!r} has no pose to set")
         env.set_pose(**pose)
+
+    def set_target(self, env: gym.Env, target: dict[str, float]) -> dict[str, float]:
+        """Command ``target`` on ``env``; return the whole target now commanded."""
+        if not self.target_fields:
+            raise ValueError(f"sim {self.name!r} takes no target")
+        env.set_target(**target)
+        return self.target(env)
+
+    def target(self, env: gym.Env) -> dict[str, float]:
+        return {name: getattr(env.target, name) for name in self.target_fields}
 
 
 def _c172(variant: str) -> gym.Env:
@@ -58,6 +69,7 @@ SIMS: dict[str, SimSpec] = {
         validate_action=_validate_c172_action,
         neutral_action=(0.0, 0.0, 0.0, 0.0),
         pose_fields=POSE_FIELDS,
+        target_fields=("heading_deg", "altitude_ft"),
     ),
 }
 

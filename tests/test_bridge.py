@@ -13,7 +13,7 @@ from gymnasium.utils.env_checker import check_env
 
 import sim
 from bridge.client import BridgeError, BridgeRejected, RemoteEnv, RemoteVectorEnv
-from bridge.protocol import Control, Diagnostics, Keys, State, decode, encode
+from bridge.protocol import Control, Diagnostics, Event, Keys, State, decode, encode
 from bridge.server import Bridge
 from bridge.session import open_session
 from bridge.sims import SIMS
@@ -225,3 +225,51 @@ def test_too_few_instances_is_a_clear_error(router_endpoint, hosted):
         RemoteVectorEnv(
             "c172", 1, connect=[router_endpoint], bridges=["absent"], discover_timeout=0.5
         )
+
+
+def test_target_verb_moves_the_target_and_every_change_is_an_event(router_endpoint, hosted):
+    hosted("events", 1, episode_s=0.5)
+    env = RemoteEnv("c172", "events", connect=[router_endpoint])
+    session = env.bus.session
+    events: queue.SimpleQueue[Event] = queue.SimpleQueue()
+    subscriber = session.declare_subscriber(
+        Keys("c172", "events").instance_verb(0, "event"),
+        lambda sample: events.put(decode(sample.payload.to_bytes(), Event)),
+    )
+    time.sleep(0.2)  # let the subscription reach the bridge
+    with pytest.raises(RuntimeError, match="reset"):
+        env.set_target(heading_deg=90.0)
+    env.reset(seed=1)
+    assert env.set_target(heading_deg=90.0) == {"heading_deg": 90.0, "altitude_ft": 6000.0}
+    obs, *_ = env.step(np.zeros(4, dtype=np.float32))
+    heading = env.telemetry(["heading_true_deg"])["heading_true_deg"]
+    assert obs[10] == pytest.approx(sim.tasks.wrap_degrees(90.0 - heading), abs=1e-3)
+    assert env.telemetry(["target_heading_deg"]) == {"target_heading_deg": 90.0}
+    with pytest.raises(ValueError, match="altitude_ft"):
+        env.set_target(altitude_ft=-5.0)  # rejected by the schema; nothing changes
+    assert env.telemetry(["target_altitude_ft"]) == {"target_altitude_ft": 6000.0}
+    env.pause(True)
+    env.pause(False)
+    while not any(env.step(np.zeros(4, dtype=np.float32))[2:4]):
+        pass
+    kinds = []
+    assert wait_until(
+        lambda: kinds.extend(_drain(events)) or kinds[-1:] == [("episode_end", "time_limit")]
+    )
+    assert kinds == [
+        ("episode_start", "seed=1"),
+        ("target_change", "heading_deg=90 altitude_ft=6000"),
+        ("pause", ""),
+        ("resume", ""),
+        ("episode_end", "time_limit"),
+    ]
+    subscriber.undeclare()
+    env.close()
+
+
+def _drain(events: queue.SimpleQueue) -> list[tuple[str, str]]:
+    drained = []
+    while not events.empty():
+        event = events.get()
+        drained.append((event.kind, event.detail))
+    return drained
