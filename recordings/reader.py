@@ -69,13 +69,14 @@ def is_bus(channel: Channel) -> bool:
 
 
 def iter_messages(
-    reader: SeekingReader, topics: Iterable[str] | None = None
+    reader: SeekingReader, topics: Iterable[str] | None = None, file_order: bool = False
 ) -> Iterator[tuple[Schema | None, Channel, Message]]:
-    """Messages in log-time order (ties in file order), optionally on ``topics`` only."""
+    """Messages in log-time order (ties in file order), or in file order: the order in which
+    the recorder received them. Optionally on ``topics`` only."""
     wanted = None if topics is None else list(topics)
     if wanted is not None and not wanted:
         return
-    yield from reader.iter_messages(topics=wanted, log_time_order=True)
+    yield from reader.iter_messages(topics=wanted, log_time_order=not file_order)
 
 
 def summary(reader: SeekingReader) -> Any:
