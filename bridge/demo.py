@@ -2,7 +2,9 @@
 
 A router and a bridge start inside the process (the embedded default); the PID autopilot flies
 the bridged C172 through a ``RemoteEnv`` exactly as an agent would, then the flight is reported
-as a table and a PNG. ``--local`` flies the same episode in-process, without the bus.
+as a table and a PNG. An in-process recorder on the bridge's session records the bus into
+``flight.mcap`` beside them (``--no-record`` turns it off). ``--local`` flies the same episode
+in-process, without the bus (and so without a recording).
 """
 
 from __future__ import annotations
@@ -25,6 +27,10 @@ from sim.c172 import C172Env
 from sim.flight import fly_episode, summarize
 from sim.plot import plot_flight
 from sim.tasks import TASKS, make_task
+
+# The demo is the one bridge module above recordings/ (which builds on bridge/): it imports the
+# recorder where it records, so the rest of bridge/ never loads it.
+RECORDING_NAME = "flight.mcap"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -59,6 +65,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         f"(default {DEFAULT_ROUTER_ENDPOINT})",
     )
     parser.add_argument("--local", action="store_true", help="fly in-process, without the bus")
+    parser.add_argument(
+        "--no-record",
+        action="store_true",
+        help=f"do not record the bus into DIR/{RECORDING_NAME}",
+    )
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.set_defaults(handler=run)
 
@@ -72,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
         console.print(f"[red]error:[/red] {exc}")
         return 2
     out = args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
+    recorded: Path | None = None
     with contextlib.ExitStack() as stack:
         if args.local:
             env = C172Env(task)
@@ -81,6 +93,11 @@ def run(args: argparse.Namespace) -> int:
             env = RemoteEnv("c172", bridge=bus.bridge.keys.bridge, connect=[bus.connect])
             router = "embedded router" if bus.embedded_router else "joined router"
             route = f"through the bus ({router} {bus.connect})"
+            if not args.no_record:
+                from recordings.recorder import recording
+
+                recorded = out / RECORDING_NAME
+                stack.enter_context(recording(bus.bridge.session, recorded))
         stack.callback(env.close)
         with Progress(
             TextColumn("flying [bold]{task.description}"),
@@ -106,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
     )
     summary["plot"] = str(plot)
     summary["route"] = route
+    summary["recording"] = None if recorded is None else str(recorded)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if args.json:
         print(json.dumps(summary))
@@ -114,8 +132,13 @@ def run(args: argparse.Namespace) -> int:
     table.add_column("figure")
     table.add_column("value", justify="right")
     for key, value in summary.items():
-        if key not in ("plot", "route"):
+        if key not in ("plot", "route", "recording"):
             table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
     console.print(table)
+    if recorded is not None:
+        console.print(
+            f"recording: [bold]{recorded}[/bold] (skybridge inspect / plot / replay it, "
+            "or open it in Foxglove Studio)"
+        )
     console.print(f"plot: [bold]{plot}[/bold]")
     return 0

@@ -284,7 +284,7 @@ def _print_inspection(console: Console, found: Inspection) -> None:
     )
     topics = Table(title="topics")
     for column in ("topic", "schema", "source"):
-        topics.add_column(column)
+        topics.add_column(column, overflow="fold")
     topics.add_column("messages", justify="right")
     topics.add_column("rate [Hz]", justify="right")
     for t in found.topics:

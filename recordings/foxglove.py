@@ -240,7 +240,7 @@ def _cube(centre: tuple[float, ...], size: tuple[float, ...], color: Color) -> C
 @dataclass
 class _Aircraft:
     color: Color
-    last_fix_ns: int | None = None
+    last_fix_s: float | None = None
     last_scene_ns: int | None = None
 
 
@@ -248,12 +248,14 @@ class _Aircraft:
 class Deriver:
     """Turns raw ``State`` and ``Event`` payloads into well-known messages.
 
-    Location and transform go out at most ``hz`` times per second of the messages' own
-    timestamps (``stamp_ns``) per aircraft, the scene model once a second; events always. The
-    result depends on the payloads and their order only, so a replayed stream derives the same.
+    Location and transform go out at most ``hz`` times per simulated second per aircraft (by
+    the telemetry's ``time_s``, or the message's ``stamp_ns`` without it), so a lockstep flight
+    that runs far faster than real time keeps its whole track; the scene model goes out once a
+    second of ``stamp_ns``; events always. The result depends on the payloads and their order
+    only, so a replayed stream derives the same messages.
     """
 
-    hz: float = 20.0
+    hz: float = 10.0
     origin: tuple[float, float] | None = None  # latitude, longitude of the map frame's origin
     _aircraft: dict[str, _Aircraft] = field(default_factory=dict)
 
@@ -277,9 +279,12 @@ class Deriver:
         if craft.last_scene_ns is None or now - craft.last_scene_ns >= 1_000_000_000:
             craft.last_scene_ns = now
             out.append(self._scene(name, now, craft.color))
-        if craft.last_fix_ns is not None and now - craft.last_fix_ns < 1e9 / self.hz:
-            return out
-        craft.last_fix_ns = now
+        clock = t.get("time_s")
+        clock = now / 1e9 if not isinstance(clock, int | float) else float(clock)
+        last = craft.last_fix_s
+        if last is not None and 0.0 <= clock - last < 1.0 / self.hz - 1e-6:
+            return out  # too soon after the previous fix (a clock going back is a new episode)
+        craft.last_fix_s = clock
         stamp = Time.from_ns(now)
         fps = FT_TO_M
         velocity = Vector3(

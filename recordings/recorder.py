@@ -88,7 +88,7 @@ class RecorderConfig:
     flush_s: float = 0.5  # a received message reaches the OS within this time
     chunk_bytes: int = 256 * 1024  # uncompressed chunk size before a chunk is closed early
     foxglove: bool = True  # derive Foxglove well-known channels
-    foxglove_hz: float = 20.0  # per aircraft, location and transform at most this often
+    foxglove_hz: float = 10.0  # location and transform per aircraft and simulated second
     max_queue: int = 1_000_000  # samples waiting for the writer; beyond, they are dropped
     fsync: bool = False  # also fsync at every flush (power loss, not just a killed process)
 
