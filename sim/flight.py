@@ -26,11 +26,34 @@ class FlightLog:
     rewards: list[float] = field(default_factory=list)
     targets: list[tuple[float, float]] = field(default_factory=list)
     in_band: list[bool] = field(default_factory=list)
+    target_changed: list[bool] = field(default_factory=list)
     outcome: str = ""
+    terminated: bool = False
 
     @property
     def time_s(self) -> np.ndarray:
         return np.arange(1, len(self.rewards) + 1) / self.agent_hz
+
+    def record(
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        step_reward: float,
+        terminated: bool,
+        truncated: bool,
+        info: dict[str, Any],
+    ) -> None:
+        """Append one ``env.step`` (its ``action`` and what came back); on the last step also
+        keep the outcome (the termination or truncation reason) and whether it terminated."""
+        self.observations.append(obs)
+        self.actions.append(np.asarray(action, dtype=np.float32))
+        self.rewards.append(float(step_reward))
+        self.targets.append((info["target_heading_deg"], info["target_altitude_ft"]))
+        self.in_band.append(bool(info.get("in_band", False)))
+        self.target_changed.append(bool(info.get("target_changed", False)))
+        if terminated or truncated:
+            self.outcome = info.get("termination_reason") or info.get("truncation_reason", "")
+            self.terminated = bool(terminated)
 
 
 def fly_episode(
@@ -50,15 +73,10 @@ def fly_episode(
     while True:
         action = policy.act(obs, deterministic=True)
         obs, step_reward, terminated, truncated, info = env.step(action)
-        log.observations.append(obs)
-        log.actions.append(np.asarray(action, dtype=np.float32))
-        log.rewards.append(float(step_reward))
-        log.targets.append((info["target_heading_deg"], info["target_altitude_ft"]))
-        log.in_band.append(bool(info.get("in_band", False)))
+        log.record(obs, action, step_reward, terminated, truncated, info)
         if on_step is not None:
             on_step(len(log.rewards))
         if terminated or truncated:
-            log.outcome = info.get("termination_reason") or info.get("truncation_reason", "")
             return log
 
 

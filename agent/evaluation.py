@@ -1,0 +1,581 @@
+"""The seeded scenario suite: any policy beside the PID baseline, in one table and one JSON.
+
+Scenarios (:data:`SCENARIOS`), each a task preset of :mod:`sim.tasks` flown on c172p:
+
+* ``S1``, the seed task (``hold``): hold 164 deg / 6000 ft from random offsets (+-300 ft,
+  +-45 deg, with airspeed, roll and pitch jitter), calm air, 5 minutes;
+* ``S2``, target steps (``steps``): 8 commanded changes in 10 minutes (heading +-10..180 deg,
+  altitude +-200..2000 ft), calm air;
+* ``S3`` (``steps-turbulent``): S2 in moderate Milspec turbulence with a 15 kt wind.
+
+Every policy flies the same seeds in every scenario (episode ``k`` resets with seed
+``first_seed + k``), so the comparison is paired. A policy is anything with
+``act(obs, deterministic=True)`` and optionally ``reset()`` (:class:`sim.flight.Policy`); one
+whose ``batched`` attribute is true also maps an ``(N, 11)`` batch to ``(N, 4)`` actions, and
+then flies a whole chunk of episodes in lockstep, one ``act`` call per step for all of them. It
+must then keep no state across steps: one instance serves every episode of the chunk. The env
+is deterministic given the seed, so this gives the same flights as one episode at a time
+(as long as the policy maps each row of a batch exactly as it maps that row alone).
+
+Per-episode figures, from the log of every step (row ``k``: the state after action ``k``, the
+target then in force, the env's in-band flag and whether the target changed on that step).
+Rows whose state is not finite (the failing step of a ``non_finite_state`` crash) are dropped
+first.
+
+* ``crashed``: the episode terminated (altitude floor, ground contact, loss of control or a
+  non-finite state) instead of reaching its time limit.
+* ``in_band_pct``: % of steps inside both bands at once, +-10 ft and +-15 deg (the env's
+  ``info["in_band"]``; a failing step is never in band).
+* ``heading_5deg_pct``: % of steps with ``|heading error| <= 5`` deg.
+* ``altitude_rms_ft``, ``heading_rms_deg``: root mean square of the observed altitude error and
+  (wrapped) heading error over all steps.
+* ``max_bank_deg``: the largest ``|roll|``.
+* ``smoothness``: mean over steps ``k >= 1`` and the 4 controls of ``|a_k - a_(k-1)|``, the
+  actions as applied (clipped to [-1, 1]); lower is smoother.
+* ``responses``: one per commanded target change (``info["target_changed"]``). In a scenario
+  without target steps (S1) the episode start is the one response instead, timed from t = 0.
+  A response's segment runs from its change to the next change or the episode's end.
+
+  - ``settle_s``: time from the change (the time of the first step that sees the new target,
+    or 0 for the episode start) to the first step from which the aircraft stays in band until
+    the segment ends; ``settled`` is false (and ``settle_s`` is ``None``) when the segment's
+    last step is out of band, so an episode that crashes never settles its last response.
+  - ``altitude_overshoot_ft``, ``heading_overshoot_deg``: the largest excursion past the new
+    target in the direction the aircraft had to go (the sign of the error on the segment's
+    first step), ``max(0, max(-sign(e_0) * e))`` over the segment, 0 if never past. The heading
+    error is unwrapped along the segment, so a turn through +-180 stays continuous; a turn the
+    long way round counts as no overshoot.
+
+Aggregates over a scenario's episodes (:class:`Figures`): ``crashes`` (count),
+``in_band_pct`` and ``heading_5deg_pct`` (means over episodes), ``altitude_rms_ft`` and
+``heading_rms_deg`` (RMS over all steps of all episodes pooled), ``settled_pct`` (% of all
+responses that settled), ``settle_median_s``, ``settle_p90_s``, ``settle_mean_s`` (over
+settled responses; numpy's linear-interpolation percentile), ``altitude_overshoot_ft`` and
+``heading_overshoot_deg`` (means over all responses), ``max_bank_max_deg`` and
+``max_bank_mean_deg`` (the maximum and mean of the episodes' ``max_bank_deg``) and
+``smoothness`` (mean over episodes). A figure with nothing to average over is ``None``.
+
+Episodes are split into contiguous chunks of at most 10 seeds, the same chunks whatever the
+number of workers (a batched policy sees the same batches), flown in ``workers`` processes (the
+``spawn`` context; ``workers=1`` flies in this process). Policies travel to the workers as a
+picklable :class:`PolicySpec` and are loaded there (:func:`load`): ``"pid"`` is the PID
+baseline at the scenario's agent rate, a ``"file"`` spec is ``loader(spec.path)``, e.g.
+``loader=agent.load_policy`` (a module-level function, so that it pickles)::
+
+    suite = evaluate_suite(
+        {"policy": PolicySpec("file", "agent/policies/c172.pt"), "pid": PID_BASELINE},
+        episodes=100,
+        loader=load_policy,
+        progress=True,
+    )
+    Console().print(render_table(suite))
+    json.dumps(suite.to_json())
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import multiprocessing
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any, Literal
+
+import numpy as np
+from rich.progress import Progress
+from rich.table import Table
+
+from sim.baseline import PIDAutopilot
+from sim.c172 import C172Env
+from sim.flight import FlightLog, Policy, fly_episode
+
+PolicyLoader = Callable[[str], Policy]
+HEADING_TIGHT_DEG = 5.0
+SMOOTHNESS_TOLERANCE = 0.2  # the policy may be up to 20 % rougher than the baseline
+_CHUNK_EPISODES = 10  # seeds per chunk, whatever the workers: the same batches, the same bits
+_ALT, _HDG, _ROLL = 9, 10, 5  # observation columns (sim/c172.py)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One scenario of the suite: a task preset with nested overrides (see
+    :func:`sim.tasks.make_task`), e.g. ``{"episode_s": 20.0}`` for a short test flight."""
+
+    name: str
+    description: str
+    task: str
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+
+    def make_env(self) -> C172Env:
+        """A c172p env flying this scenario's task."""
+        return C172Env(self.task, **self.overrides)
+
+
+SCENARIOS: dict[str, Scenario] = {
+    "S1": Scenario("S1", "seed task: 164 deg / 6000 ft from random offsets, calm air", "hold"),
+    "S2": Scenario("S2", "8 target steps in 10 minutes, calm air", "steps"),
+    "S3": Scenario("S3", "S2 in moderate turbulence, 15 kt wind", "steps-turbulent"),
+}
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """How a worker gets a policy: ``kind="pid"`` for the PID baseline, or ``kind="file"`` with
+    the ``path`` of a learned policy, loaded by the ``loader`` given to the evaluation."""
+
+    kind: Literal["pid", "file"] = "pid"
+    path: str = ""
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("pid", "file"):
+            raise ValueError(f"PolicySpec.kind must be 'pid' or 'file', got {self.kind!r}")
+        if (self.kind == "file") != bool(self.path):
+            raise ValueError(f"a 'file' spec needs a path and a 'pid' spec none, got {self}")
+
+
+PID_BASELINE = PolicySpec("pid")
+
+
+@dataclass(frozen=True)
+class StepResponse:
+    """How one commanded target change (or, in S1, the episode start) was flown."""
+
+    start_s: float
+    settled: bool
+    settle_s: float | None
+    altitude_overshoot_ft: float
+    heading_overshoot_deg: float
+
+
+@dataclass(frozen=True)
+class EpisodeFigures:
+    """One episode's figures (see the module docstring for each definition)."""
+
+    seed: int
+    outcome: str
+    crashed: bool
+    steps: int
+    duration_s: float
+    in_band_pct: float
+    heading_5deg_pct: float
+    altitude_rms_ft: float
+    heading_rms_deg: float
+    max_bank_deg: float
+    smoothness: float
+    responses: tuple[StepResponse, ...]
+
+
+@dataclass(frozen=True)
+class Figures:
+    """A scenario's aggregate figures over its episodes (see the module docstring)."""
+
+    episodes: int
+    crashes: int
+    in_band_pct: float
+    heading_5deg_pct: float
+    altitude_rms_ft: float
+    heading_rms_deg: float
+    responses: int
+    settled_pct: float | None
+    settle_median_s: float | None
+    settle_p90_s: float | None
+    settle_mean_s: float | None
+    altitude_overshoot_ft: float | None
+    heading_overshoot_deg: float | None
+    max_bank_max_deg: float
+    max_bank_mean_deg: float
+    smoothness: float
+
+
+@dataclass(frozen=True)
+class ScenarioResult:
+    """One policy's episodes in one scenario, in seed order, and their aggregate."""
+
+    scenario: str
+    episodes: tuple[EpisodeFigures, ...]
+
+    @property
+    def seeds(self) -> list[int]:
+        return [e.seed for e in self.episodes]
+
+    @cached_property
+    def figures(self) -> Figures:
+        return aggregate(self.episodes)
+
+    def to_json(self) -> dict[str, Any]:
+        """The aggregate figures and every episode's figures, as plain JSON values."""
+        return {
+            "figures": dataclasses.asdict(self.figures),
+            "episodes": [dataclasses.asdict(e) for e in self.episodes],
+        }
+
+
+@dataclass(frozen=True)
+class SuiteResult:
+    """Every policy in every scenario over the same seeds: ``results[scenario][policy]``."""
+
+    seeds: tuple[int, ...]
+    scenarios: tuple[Scenario, ...]
+    policies: dict[str, PolicySpec]
+    results: dict[str, dict[str, ScenarioResult]]
+
+    def to_json(self) -> dict[str, Any]:
+        """Seeds, policies and, per scenario and policy, every figure and episode outcome."""
+        return {
+            "seeds": list(self.seeds),
+            "policies": {name: dataclasses.asdict(s) for name, s in self.policies.items()},
+            "scenarios": {
+                s.name: {
+                    "description": s.description,
+                    "task": s.task,
+                    "overrides": dict(s.overrides),
+                    "policies": {
+                        name: result.to_json() for name, result in self.results[s.name].items()
+                    },
+                }
+                for s in self.scenarios
+            },
+        }
+
+
+# -- figures --------------------------------------------------------------------------------
+
+
+def episode_figures(log: FlightLog, seed: int, from_start: bool) -> EpisodeFigures:
+    """The figures of one flown episode. ``from_start``: the episode start is the one response
+    (a task without target steps) instead of the commanded changes."""
+    obs = np.asarray(log.observations, dtype=np.float64)
+    finite = np.isfinite(obs).all(axis=1)
+    obs = obs[finite]
+    actions = np.clip(np.asarray(log.actions, dtype=np.float64)[finite], -1.0, 1.0)
+    in_band = np.asarray(log.in_band, dtype=bool)[finite]
+    changed = np.asarray(log.target_changed, dtype=bool)[finite]
+    time_s = log.time_s[finite]
+    starts = [0] if from_start else np.flatnonzero(changed).tolist()
+    ends = [*starts[1:], len(obs)]
+    responses = tuple(
+        step_response(obs[a:b], in_band[a:b], time_s[a:b], 0.0 if from_start else time_s[a])
+        for a, b in zip(starts, ends, strict=True)
+    )
+    return EpisodeFigures(
+        seed=seed,
+        outcome=log.outcome,
+        crashed=log.terminated,
+        steps=len(obs),
+        duration_s=len(log.rewards) / log.agent_hz,
+        in_band_pct=100.0 * float(in_band.mean()),
+        heading_5deg_pct=100.0 * float(np.mean(np.abs(obs[:, _HDG]) <= HEADING_TIGHT_DEG)),
+        altitude_rms_ft=_rms(obs[:, _ALT]),
+        heading_rms_deg=_rms(obs[:, _HDG]),
+        max_bank_deg=float(np.max(np.abs(obs[:, _ROLL]))),
+        smoothness=float(np.mean(np.abs(np.diff(actions, axis=0)))) if len(actions) > 1 else 0.0,
+        responses=responses,
+    )
+
+
+def step_response(
+    obs: np.ndarray, in_band: np.ndarray, time_s: np.ndarray, start_s: float
+) -> StepResponse:
+    """Settle time and overshoots over one response's segment of rows (see the module doc)."""
+    outside = np.flatnonzero(~in_band)
+    settled = not outside.size or outside[-1] < len(in_band) - 1
+    settle_at = outside[-1] + 1 if outside.size else 0
+    return StepResponse(
+        start_s=float(start_s),
+        settled=bool(settled),
+        settle_s=float(time_s[settle_at] - start_s) if settled else None,
+        altitude_overshoot_ft=_overshoot(obs[:, _ALT]),
+        heading_overshoot_deg=_overshoot(np.unwrap(obs[:, _HDG], period=360.0)),
+    )
+
+
+def _overshoot(error: np.ndarray) -> float:
+    """The largest excursion past zero error away from the first error's side, or 0."""
+    return max(0.0, float(np.max(-np.sign(error[0]) * error)))
+
+
+def _rms(values: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(values))))
+
+
+def aggregate(episodes: Sequence[EpisodeFigures]) -> Figures:
+    """A scenario's aggregate figures over its episodes (see the module docstring)."""
+    steps = np.array([e.steps for e in episodes], dtype=np.float64)
+    responses = [r for e in episodes for r in e.responses]
+    settle = [r.settle_s for r in responses if r.settle_s is not None]
+    max_bank = [e.max_bank_deg for e in episodes]
+    return Figures(
+        episodes=len(episodes),
+        crashes=sum(e.crashed for e in episodes),
+        in_band_pct=_mean([e.in_band_pct for e in episodes]),
+        heading_5deg_pct=_mean([e.heading_5deg_pct for e in episodes]),
+        altitude_rms_ft=_pooled_rms([e.altitude_rms_ft for e in episodes], steps),
+        heading_rms_deg=_pooled_rms([e.heading_rms_deg for e in episodes], steps),
+        responses=len(responses),
+        settled_pct=100.0 * len(settle) / len(responses) if responses else None,
+        settle_median_s=_percentile(settle, 50.0),
+        settle_p90_s=_percentile(settle, 90.0),
+        settle_mean_s=_mean_or_none(settle),
+        altitude_overshoot_ft=_mean_or_none([r.altitude_overshoot_ft for r in responses]),
+        heading_overshoot_deg=_mean_or_none([r.heading_overshoot_deg for r in responses]),
+        max_bank_max_deg=float(np.max(max_bank)),
+        max_bank_mean_deg=_mean(max_bank),
+        smoothness=_mean([e.smoothness for e in episodes]),
+    )
+
+
+def _mean(values: Sequence[float]) -> float:
+    return float(np.mean(values))
+
+
+def _mean_or_none(values: Sequence[float]) -> float | None:
+    return _mean(values) if values else None
+
+
+def _percentile(values: Sequence[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def _pooled_rms(rms: Sequence[float], steps: np.ndarray) -> float:
+    """The RMS over all steps of all episodes, from each episode's RMS and step count."""
+    return float(np.sqrt(np.sum(np.square(rms) * steps) / np.sum(steps)))
+
+
+def acceptance(result: SuiteResult, policy: str, baseline: str = "pid") -> dict[str, bool]:
+    """The issue's bar for ``policy`` against ``baseline``: no crashes in any scenario; in the
+    target-step scenarios (S2, S3) RMS altitude and heading errors no worse than the baseline's;
+    everywhere, smoothness within :data:`SMOOTHNESS_TOLERANCE` of the baseline's or better."""
+    checks: dict[str, bool] = {}
+    for scenario in result.scenarios:
+        ours = result.results[scenario.name][policy].figures
+        theirs = result.results[scenario.name][baseline].figures
+        checks[f"{scenario.name} no crashes"] = ours.crashes == 0
+        if scenario.name in ("S2", "S3"):
+            checks[f"{scenario.name} altitude RMS"] = ours.altitude_rms_ft <= theirs.altitude_rms_ft
+            checks[f"{scenario.name} heading RMS"] = ours.heading_rms_deg <= theirs.heading_rms_deg
+        checks[f"{scenario.name} smoothness"] = ours.smoothness <= theirs.smoothness * (
+            1.0 + SMOOTHNESS_TOLERANCE
+        )
+    return checks
+
+
+# -- flying ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    """Contiguous seeds of one policy in one scenario, flown by one worker call."""
+
+    policy: str
+    spec: PolicySpec
+    scenario: Scenario
+    seeds: tuple[int, ...]
+    loader: PolicyLoader | None
+
+
+def load(spec: PolicySpec, agent_hz: float, loader: PolicyLoader | None = None) -> Policy:
+    """The policy ``spec`` names: the PID baseline at ``agent_hz``, or ``loader(spec.path)``."""
+    _check_loadable(spec, loader)
+    return PIDAutopilot(agent_hz=agent_hz) if spec.kind == "pid" else loader(spec.path)
+
+
+def _check_loadable(spec: PolicySpec, loader: PolicyLoader | None) -> None:
+    if spec.kind == "file" and loader is None:
+        raise ValueError(f"{spec} needs a loader, e.g. loader=agent.load_policy")
+
+
+def _fly_chunk(chunk: _Chunk) -> list[EpisodeFigures]:
+    """Fly a chunk's episodes (the worker's job) and return their figures in seed order."""
+    first = chunk.scenario.make_env()
+    policy = load(chunk.spec, first.task.agent_hz, chunk.loader)
+    batched = bool(getattr(policy, "batched", False))
+    envs = [first, *(chunk.scenario.make_env() for _ in chunk.seeds[1:])] if batched else [first]
+    try:
+        if batched:
+            logs = fly_batch(envs, policy, chunk.seeds)
+        else:
+            logs = [fly_episode(first, policy, s, first.task.agent_hz) for s in chunk.seeds]
+    finally:
+        for env in envs:
+            env.close()
+    from_start = first.task.target_steps.count == 0
+    return [episode_figures(log, s, from_start) for log, s in zip(logs, chunk.seeds, strict=True)]
+
+
+def fly_batch(envs: Sequence[C172Env], policy: Policy, seeds: Sequence[int]) -> list[FlightLog]:
+    """Fly one episode per env, env ``i`` reset with ``seeds[i]``, in lockstep: one
+    ``policy.act`` call per step on the ``(N, 11)`` batch of every env's latest observation.
+
+    The batch keeps its shape to the end (an ended episode's row stays, its action unused): a
+    policy's numerics may depend on the batch size (e.g. torch's matrix kernels), never on how
+    many episodes are still flying.
+    """
+    if hasattr(policy, "reset"):
+        policy.reset()
+    logs = [FlightLog(agent_hz=env.task.agent_hz) for env in envs]
+    obs = np.stack([env.reset(seed=seed)[0] for env, seed in zip(envs, seeds, strict=True)])
+    flying = np.ones(len(envs), dtype=bool)
+    while flying.any():
+        actions = np.array(policy.act(obs.copy(), deterministic=True), dtype=np.float32)
+        for i in np.flatnonzero(flying):
+            obs[i], step_reward, terminated, truncated, info = envs[i].step(actions[i])
+            logs[i].record(obs[i].copy(), actions[i], step_reward, terminated, truncated, info)
+            flying[i] = not (terminated or truncated)
+    return logs
+
+
+def _chunks(
+    specs: Mapping[str, PolicySpec],
+    scenarios: Iterable[Scenario],
+    seeds: Sequence[int],
+    workers: int,
+    loader: PolicyLoader | None,
+) -> list[_Chunk]:
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+    if not seeds:
+        raise ValueError("evaluation needs at least one seed")
+    for spec in specs.values():
+        _check_loadable(spec, loader)
+    parts = math.ceil(len(seeds) / _CHUNK_EPISODES)
+    return [
+        _Chunk(name, spec, scenario, tuple(int(s) for s in part), loader)
+        for scenario in scenarios
+        for name, spec in specs.items()
+        for part in np.array_split(np.asarray(seeds), parts)
+    ]
+
+
+def _fly_all(
+    chunks: Sequence[_Chunk], workers: int, progress: bool
+) -> dict[tuple[str, str], list[EpisodeFigures]]:
+    """Every chunk's figures, joined in seed order per (scenario, policy)."""
+    results: dict[tuple[str, str], list[EpisodeFigures]] = {}
+    with ExitStack() as stack:
+        advance = stack.enter_context(_progress_bar(progress, sum(len(c.seeds) for c in chunks)))
+        mapper = (
+            map
+            if workers == 1
+            else stack.enter_context(
+                ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+            ).map
+        )
+        for chunk, figures in zip(chunks, mapper(_fly_chunk, chunks), strict=True):
+            results.setdefault((chunk.scenario.name, chunk.policy), []).extend(figures)
+            advance(len(chunk.seeds))
+    return results
+
+
+@contextmanager
+def _progress_bar(enabled: bool, total: int) -> Iterator[Callable[[int], None]]:
+    """An ``advance(episodes)`` callable driving a rich bar (a no-op when not ``enabled``)."""
+    with Progress(disable=not enabled, transient=True) as bar:
+        task = bar.add_task("evaluating episodes", total=total)
+        yield lambda episodes: bar.advance(task, episodes)
+
+
+def evaluate(
+    policy_spec: PolicySpec,
+    scenario: Scenario,
+    seeds: Sequence[int],
+    workers: int = 2,
+    loader: PolicyLoader | None = None,
+    progress: bool = False,
+) -> ScenarioResult:
+    """Fly ``policy_spec`` in ``scenario`` once per seed.
+
+    Args:
+        policy_spec: the policy, loaded in each worker (see :func:`load`).
+        scenario: what to fly, e.g. ``SCENARIOS["S2"]``.
+        seeds: one episode per seed, reported in this order.
+        workers: processes to fly in; 1 flies in this process.
+        loader: ``path -> policy`` for ``"file"`` specs, e.g. ``agent.load_policy``; it must
+            pickle (a module-level function) when ``workers > 1``.
+        progress: show a rich progress bar.
+    """
+    chunks = _chunks({"policy": policy_spec}, [scenario], seeds, workers, loader)
+    return ScenarioResult(
+        scenario.name, tuple(_fly_all(chunks, workers, progress)[(scenario.name, "policy")])
+    )
+
+
+def evaluate_suite(
+    policy_specs: Mapping[str, PolicySpec],
+    scenarios: Iterable[Scenario] = tuple(SCENARIOS.values()),
+    episodes: int = 100,
+    first_seed: int = 0,
+    workers: int = 2,
+    loader: PolicyLoader | None = None,
+    progress: bool = False,
+) -> SuiteResult:
+    """Fly every policy in every scenario over seeds ``first_seed .. first_seed + episodes - 1``.
+
+    Args:
+        policy_specs: name -> policy, in table order, e.g. ``{"policy": ..., "pid": PID_BASELINE}``.
+        scenarios: the scenarios, in table order (default: S1, S2, S3).
+        episodes: episodes per policy and scenario.
+        first_seed: the first episode's seed.
+        workers, loader, progress: as for :func:`evaluate`; one pool serves the whole suite.
+    """
+    scenarios = tuple(scenarios)
+    seeds = tuple(range(first_seed, first_seed + episodes))
+    flown = _fly_all(_chunks(policy_specs, scenarios, seeds, workers, loader), workers, progress)
+    return SuiteResult(
+        seeds=seeds,
+        scenarios=scenarios,
+        policies=dict(policy_specs),
+        results={
+            s.name: {
+                name: ScenarioResult(s.name, tuple(flown[s.name, name])) for name in policy_specs
+            }
+            for s in scenarios
+        },
+    )
+
+
+# -- the table ------------------------------------------------------------------------------
+
+# (header, Figures field, format) in column order.
+_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("crashes", "crashes", "d"),
+    ("in band %", "in_band_pct", ".1f"),
+    ("±5° %", "heading_5deg_pct", ".1f"),
+    ("alt RMS ft", "altitude_rms_ft", ".1f"),
+    ("hdg RMS °", "heading_rms_deg", ".2f"),
+    ("settled %", "settled_pct", ".0f"),
+    ("settle med s", "settle_median_s", ".1f"),
+    ("settle p90 s", "settle_p90_s", ".1f"),
+    ("overshoot ft", "altitude_overshoot_ft", ".1f"),
+    ("overshoot °", "heading_overshoot_deg", ".1f"),
+    ("bank max °", "max_bank_max_deg", ".1f"),
+    ("bank mean °", "max_bank_mean_deg", ".1f"),
+    ("mean |Δu|", "smoothness", ".4f"),
+)
+
+
+def render_table(result: SuiteResult) -> Table:
+    """One table: a row per scenario and policy (policies side by side), a column per figure."""
+    seeds = result.seeds
+    table = Table(title=f"{len(seeds)} episodes per scenario, seeds {seeds[0]}..{seeds[-1]}")
+    table.add_column("scenario")
+    table.add_column("policy")
+    for header, _, _ in _COLUMNS:
+        table.add_column(header, justify="right")
+    for scenario in result.scenarios:
+        rows = result.results[scenario.name]
+        for i, (name, scenario_result) in enumerate(rows.items()):
+            figures = scenario_result.figures
+            table.add_row(
+                scenario.name if i == 0 else "",
+                name,
+                *(_format(getattr(figures, key), fmt) for _, key, fmt in _COLUMNS),
+                end_section=i == len(rows) - 1,
+            )
+    return table
+
+
+def _format(value: float | None, fmt: str) -> str:
+    return "-" if value is None else format(value, fmt)
