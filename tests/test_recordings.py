@@ -1,0 +1,370 @@
+"""MCAP recordings over a real Zenoh bus on loopback: record, replay, record again; Foxglove's
+published schemas; inspect, plot, rotation and bad files."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from bridge.client import RemoteEnv, RemoteVectorEnv
+from bridge.protocol import Control, Event, State, decode, encode, json_schema
+from bridge.server import Bridge
+from bridge.session import open_session
+from bridge.sims import SIMS
+from recordings.channels import BUS, DERIVED, SOURCE
+from recordings.inspect import inspect_recording, recover
+from recordings.recorder import Recorder, RecorderConfig, recording
+from recordings.replay import ReplayConfig, replay
+from sim.c172 import C172Env
+from sim.cli import main
+from tests.bus import wait_until
+
+FOXGLOVE = Path(__file__).parent / "data" / "foxglove"
+EPISODE_S = 2.0  # 20 steps: several episodes end in a short flight
+
+
+def read_channels(path: Path) -> dict[str, list]:
+    """Every message of a finished recording, per topic, in file (= arrival) order."""
+    by_topic: dict[str, list] = defaultdict(list)
+    with path.open("rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            by_topic[channel.topic].append((schema, channel, message))
+    return dict(by_topic)
+
+
+def payloads(path: Path) -> dict[str, list[bytes]]:
+    return {topic: [m.data for _, _, m in rows] for topic, rows in read_channels(path).items()}
+
+
+@pytest.fixture(scope="module")
+def flight(router_endpoint, tmp_path_factory) -> Path:
+    """A recording of two short-episode C172s flown in lockstep, with every kind of event, a
+    control put, a bad put and keys outside the layout; the bridge is gone when it returns."""
+    path = tmp_path_factory.mktemp("flight") / "flight.mcap"
+    spec = dataclasses.replace(
+        SIMS["c172"], make=lambda variant: C172Env(variant, episode_s=EPISODE_S)
+    )
+    bridge_session = open_session(connect=[router_endpoint])
+    bridge = Bridge(bridge_session, spec, "hold", 2, "rec", "skybridge")
+    bridge.start()
+    session = open_session(connect=[router_endpoint])
+    with recording(session, path) as recorder:
+        assert wait_until(lambda: all(bridge._listened))  # the bridge sees the subscriber
+        envs = RemoteVectorEnv("c172", 2, connect=[router_endpoint], bridges=["rec"])
+        envs.reset(seed=7)
+        rng = np.random.default_rng(0)
+        for _ in range(50):  # two episodes and a half each, with next-step autoresets
+            envs.step(rng.uniform(-0.3, 0.3, size=(2, 4)).astype(np.float32))
+        envs.close()
+        env = RemoteEnv("c172", bridge="rec", instance=1, connect=[router_endpoint])
+        env.reset(seed=3)
+        env.pause(True)
+        env.pause(False)
+        env.set_pose(altitude_ft=5000.0)
+        env.step(np.zeros(4, dtype=np.float32))
+        env.close()
+        extra = {
+            "skybridge/c172/rec/0/ctrl": encode(Control(action=[0.0, 0.1, 0.0, 0.5])),
+            "skybridge/c172/rec/1/ctrl": b'{"action": "sideways"}',  # fails its schema
+            "skybridge/lab/notes": b'{"text": "outside the layout"}',
+            "skybridge/lab/blob": b"\x00\x01 not json",
+        }
+        for key, payload in extra.items():
+            publisher = session.declare_publisher(key)
+            assert wait_until(lambda p=publisher: p.matching_status.matching)
+            publisher.put(payload)
+            publisher.undeclare()
+        assert wait_until(lambda: all(k in recorder._channels for k in extra))
+        bridge.close()
+        bridge_session.close()
+    session.close()
+    stats = recorder.stats()
+    assert stats.dropped == 0
+    assert stats.error == ""
+    assert stats.invalid == 1
+    return path
+
+
+def test_channels_carry_the_protocol_schemas_and_the_timestamps(flight):
+    channels = read_channels(flight)
+    state = channels["skybridge/c172/rec/0/state"]
+    schema, channel, _first = state[0]
+    assert (schema.name, schema.encoding, channel.message_encoding) == (
+        "skybridge.State",
+        "jsonschema",
+        "json",
+    )
+    assert json.loads(schema.data) == json_schema(State)  # the one protocol definition
+    for _, _, message in state:
+        record = decode(message.data, State)
+        assert message.publish_time == record.stamp_ns  # the message's own time
+        assert message.log_time >= record.stamp_ns  # received after it was sent
+    assert [m.sequence for _, _, m in state] == list(range(len(state)))
+    # 1 (reset) + 50 steps on instance 0
+    assert len(state) == 51
+    event_schema = channels["skybridge/c172/rec/1/event"][0][0]
+    assert json.loads(event_schema.data) == json_schema(Event)
+    assert channels["skybridge/c172/rec/0/ctrl"][0][0].name == "skybridge.Control"
+    # keys outside the layout are kept, schemaless and flagged
+    notes = channels["skybridge/lab/notes"][0]
+    assert notes[0] is None
+    assert notes[1].message_encoding == "json"
+    assert notes[1].metadata["schema"] == "unknown"
+    blob = channels["skybridge/lab/blob"][0]
+    assert blob[1].message_encoding == "application/octet-stream"
+    assert blob[2].data == b"\x00\x01 not json"
+    assert channels["skybridge/c172/rec/1/ctrl"][0][2].data == b'{"action": "sideways"}'
+    with flight.open("rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    assert chunks
+    assert {c.compression for c in chunks} == {"zstd"}
+
+
+def _validator(name: str) -> jsonschema.protocols.Validator:
+    schema = json.loads((FOXGLOVE / f"{name.removeprefix('foxglove.')}.json").read_text())
+    assert schema["title"] == name
+    cls = jsonschema.validators.validator_for(schema, default=jsonschema.Draft202012Validator)
+    cls.check_schema(schema)
+    return cls(schema)
+
+
+def test_well_known_channels_validate_against_foxglove_published_schemas(flight):
+    seen: dict[str, int] = defaultdict(int)
+    logs: list[dict] = []
+    for rows in read_channels(flight).values():
+        schema, channel = rows[0][0], rows[0][1]
+        if channel.metadata.get(SOURCE) != DERIVED:
+            continue
+        official = _validator(schema.name)
+        ours = json.loads(schema.data)
+        assert set(official.schema["required"]) <= set(ours["required"])
+        for _, _, message in rows:
+            data = json.loads(message.data)
+            official.validate(data)
+            jsonschema.validate(data, ours)
+            seen[schema.name] += 1
+            if schema.name == "foxglove.Log":
+                logs.append(data)
+    assert set(seen) == {
+        "foxglove.LocationFix",
+        "foxglove.FrameTransform",
+        "foxglove.SceneUpdate",
+        "foxglove.Log",
+    }
+    # one fix per simulated 0.1 s: every step of each aircraft
+    assert seen["foxglove.LocationFix"] == seen["foxglove.FrameTransform"] >= 2 * 51
+    messages = [log["message"] for log in logs]
+    assert any(m.startswith("episode 1 start (seed=7)") for m in messages)
+    assert sum("end after 20 steps: time_limit" in m for m in messages) == 4
+    assert {"pause at step 0", "resume at step 0"} <= set(messages)
+    assert any(m.startswith("pose: altitude_ft=5000") for m in messages)
+
+
+def test_location_and_transform_follow_the_state(flight):
+    channels = read_channels(flight)
+    states = [decode(m.data, State) for _, _, m in channels["skybridge/c172/rec/0/state"]]
+    fixes = [json.loads(m.data) for _, _, m in channels["foxglove/c172/rec/0/location"]]
+    transforms = [json.loads(m.data) for _, _, m in channels["foxglove/c172/rec/0/transform"]]
+    assert len(fixes) == len(states)
+    for state, fix, tf in zip(states, fixes, transforms, strict=True):
+        t = state.telemetry
+        assert fix["latitude"] == t["latitude_deg"]
+        assert fix["longitude"] == t["longitude_deg"]
+        assert fix["altitude"] == pytest.approx(t["altitude_ft"] * 0.3048)
+        assert tf["translation"]["z"] == pytest.approx(t["altitude_ft"] * 0.3048)
+        q = tf["rotation"]
+        # the nose (body x) points along the heading: east = sin(psi), north = cos(psi)
+        nose_east = 1 - 2 * (q["y"] ** 2 + q["z"] ** 2)
+        nose_north = 2 * (q["x"] * q["y"] + q["w"] * q["z"])
+        heading = np.degrees(np.arctan2(nose_east, nose_north)) % 360
+        difference = (heading - t["heading_true_deg"] + 180) % 360 - 180
+        assert abs(difference) < 1e-6
+
+
+def test_record_replay_record_gives_the_same_messages_on_every_channel(
+    flight, router_endpoint, tmp_path
+):
+    again = tmp_path / "again.mcap"
+    session = open_session(connect=[router_endpoint])
+    with Recorder(session, again) as recorder:
+        stats = replay(session, flight, ReplayConfig(speed=None, wait_s=5.0))
+        total = sum(len(v) for k, v in payloads(flight).items() if not k.startswith("foxglove/"))
+        assert stats.published == total
+        assert wait_until(lambda: recorder.stats().written == total)
+    session.close()
+    original, replayed = payloads(flight), payloads(again)
+    assert set(replayed) == set(original)
+    for topic, messages in original.items():
+        assert replayed[topic] == messages, topic  # payloads and order, derived ones too
+    sources = {t: rows[0][1].metadata[SOURCE] for t, rows in read_channels(again).items()}
+    assert {t for t, s in sources.items() if s == BUS} == {
+        t for t in original if not t.startswith("foxglove/")
+    }
+
+
+def test_replay_keeps_the_recorded_timing_and_filters_keys(flight, router_endpoint, tmp_path):
+    again = tmp_path / "filtered.mcap"
+    session = open_session(connect=[router_endpoint])
+    wanted = "skybridge/c172/rec/0/*"
+    with Recorder(session, again, keys=[wanted], foxglove=False):
+        stats = replay(session, flight, ReplayConfig(speed=2.0, keys=(wanted,), wait_s=5.0))
+    session.close()
+    original = read_channels(flight)
+    times = [
+        m.log_time
+        for t, rows in original.items()
+        if t.startswith("skybridge/c172/rec/0/")
+        for _, _, m in rows
+    ]
+    recorded_s = (max(times) - min(times)) / 1e9
+    assert stats.wall_s == pytest.approx(recorded_s / 2, abs=0.1)
+    got = read_channels(again)
+    assert set(got) == {
+        "skybridge/c172/rec/0/state",
+        "skybridge/c172/rec/0/event",
+        "skybridge/c172/rec/0/ctrl",
+    }
+    replayed = sorted(m.log_time for rows in got.values() for _, _, m in rows)
+    assert (replayed[-1] - replayed[0]) / 1e9 == pytest.approx(recorded_s / 2, abs=0.1)
+
+
+def test_inspect_reports_topics_rates_and_episode_outcomes(flight, capsys):
+    found = inspect_recording(flight)
+    counts = {t.topic: t.messages for t in found.topics}
+    assert counts["skybridge/c172/rec/0/state"] == 51
+    assert found.duration_s > 0
+    assert found.unknown_keys == ["skybridge/lab/notes", "skybridge/lab/blob"]
+    outcomes = [(e.aircraft, e.episode, e.seed, e.steps, e.outcome) for e in found.episodes]
+    assert outcomes[:3] == [
+        ("c172/rec/0", 1, "7", 20, "time_limit"),
+        ("c172/rec/0", 2, "", 20, "time_limit"),
+        ("c172/rec/0", 3, "", None, "unfinished"),
+    ]
+    assert ("c172/rec/1", 4, "3", None, "unfinished") in outcomes
+    assert main(["inspect", str(flight), "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["messages"] == found.messages
+    assert main(["inspect", str(flight)]) == 0
+    table = capsys.readouterr().out
+    assert "time_limit" in table
+    assert "skybridge.State" in table
+
+
+def test_plot_writes_a_png(flight, tmp_path, capsys):
+    out = tmp_path / "plot.png"
+    assert main(["plot", str(flight), "-o", str(out), "--aircraft", "c172/rec/1"]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert f"plot: {out}" in capsys.readouterr().out
+    assert main(["plot", str(flight), "-o", str(out), "--aircraft", "c172/rec/9"]) == 2
+    assert "c172/rec/1" in capsys.readouterr().err  # names the aircraft it has
+
+
+def torn(flight: Path, tmp_path: Path) -> Path:
+    """The flight cut in the middle of its last chunk."""
+    with flight.open("rb") as f:
+        last = make_reader(f).get_summary().chunk_indexes[-1]
+    path = tmp_path / "torn.mcap"
+    path.write_bytes(flight.read_bytes()[: last.chunk_start_offset + last.chunk_length // 2])
+    return path
+
+
+@pytest.mark.parametrize("kind", ["torn", "empty", "not-mcap", "missing"])
+@pytest.mark.parametrize("command", ["inspect", "plot", "replay"])
+def test_bad_files_give_one_clear_line_and_a_nonzero_status(
+    flight, tmp_path, capsys, kind, command
+):
+    path = tmp_path / f"{kind}.mcap"
+    if kind == "torn":
+        path = torn(flight, tmp_path)
+    elif kind == "empty":
+        path.write_bytes(b"")
+    elif kind == "not-mcap":
+        path.write_text("time,altitude\n0,6000\n")
+    args = [command, str(path)] + (["--connect", "tcp/127.0.0.1:1"] if command == "replay" else [])
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    expected = {
+        "torn": "unfinished MCAP file",
+        "empty": "empty file",
+        "not-mcap": "not an MCAP file",
+        "missing": "no such file",
+    }[kind]
+    assert expected in err
+    assert "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_recover_salvages_a_torn_file_and_reports_the_loss(flight, tmp_path):
+    path = torn(flight, tmp_path)
+    report = recover(path, tmp_path / "salvaged.mcap")
+    assert not report.finished
+    assert report.bytes_lost > 0
+    assert report.lost_span_ns is not None  # the cut chunk's header survived
+    with flight.open("rb") as f:
+        last = make_reader(f).get_summary().chunk_indexes[-1]
+    before = [
+        m.data
+        for rows in read_channels(flight).values()
+        for _, _, m in rows
+        if m.log_time < last.message_start_time
+    ]
+    salvaged = payloads(tmp_path / "salvaged.mcap")
+    assert sorted(b for v in salvaged.values() for b in v) == sorted(before)
+    assert report.messages == len(before)
+    assert report.lost_span_ns == (last.message_start_time, last.message_end_time)
+    # a finished file is copied whole
+    whole = recover(flight, tmp_path / "copy.mcap")
+    assert whole.finished
+    assert whole.bytes_lost == 0
+    assert payloads(tmp_path / "copy.mcap") == payloads(flight)
+
+
+def test_rotation_by_size_and_by_time_gives_finished_files(router_endpoint, tmp_path):
+    session = open_session(connect=[router_endpoint])
+    key = "skybridge/c172/rot/0/state"
+    by_size = Recorder(session, tmp_path / "size.mcap", rotate_bytes=64 * 1024, flush_s=0.05)
+    by_time = Recorder(session, tmp_path / "time.mcap", rotate_s=0.3, flush_s=0.05)
+    dropping = Recorder(session, tmp_path / "none.mcap", max_queue=0)
+    recorders = (by_size, by_time, dropping)
+    for recorder in recorders:
+        recorder.start()
+    publisher = session.declare_publisher(key)
+    for step in range(600):
+        noise = os.urandom(300).hex()  # incompressible: the files grow as the bytes come
+        publisher.put(
+            encode(State("rot", 0, 1, step, False, step, {"altitude_ft": 6000.0, "n": noise}))
+        )
+        if step % 50 == 0:
+            time.sleep(0.1)
+    by_size_stats, by_time_stats, dropped = (recorder.close() for recorder in recorders)
+    session.close()
+    assert dropped.received == dropped.dropped == 600
+    assert dropped.written == 0
+    assert by_size_stats.written == by_time_stats.written == 600
+    for recorder in (by_size, by_time):
+        assert len(recorder.paths) >= 3, recorder.paths
+        assert recorder.paths[0].name.endswith("-000.mcap")
+        steps = []
+        for path in recorder.paths:
+            found = inspect_recording(path)  # finished, or this raises
+            assert found.messages > 0
+            steps += [json.loads(b)["step"] for b in payloads(path)[key]]
+        assert steps == list(range(600))
+    assert max(p.stat().st_size for p in by_size.paths) < 64 * 1024 + 64 * 1024
+
+
+def test_recorder_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="flush_s"):
+        RecorderConfig(flush_s=2.0)
+    with pytest.raises(ValueError, match="key expression"):
+        RecorderConfig(keys=("skybridge//x",))
+    assert RecorderConfig(keys=("a/**", "a/b", "c/*")).expressions == ("a/**", "c/*")
