@@ -97,7 +97,7 @@ def flight(router_endpoint, tmp_path_factory) -> Path:
 def test_channels_carry_the_protocol_schemas_and_the_timestamps(flight):
     channels = read_channels(flight)
     state = channels["skybridge/c172/rec/0/state"]
-    schema, channel, _first = state[0]
+    schema, channel, _ = state[0]
     assert (schema.name, schema.encoding, channel.message_encoding) == (
         "skybridge.State",
         "jsonschema",
