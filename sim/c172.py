@@ -46,6 +46,7 @@ terminated, at the task's time limit (``info["truncation_reason"] = "time_limit"
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -141,6 +142,28 @@ def action_to_controls(action: Any) -> tuple[float, float, float, float]:
     rud = min(max(rud, -1.0), 1.0)
     thr = min(max(thr, -1.0), 1.0)
     return ail, -ele, -rud, 0.5 * (thr + 1.0)
+
+
+def observation_from_telemetry(record: Mapping[str, Any]) -> np.ndarray:
+    """The observation :meth:`C172Env.step` returns, rebuilt from a :meth:`C172Env.telemetry`
+    record: what an agent flying a free-running bridge has, from its state publications."""
+    altitude = record["altitude_ft"]
+    return np.array(
+        [
+            record["roll_rate_dps"],
+            record["pitch_rate_dps"],
+            record["yaw_rate_dps"],
+            altitude,
+            record["pitch_deg"],
+            record["roll_deg"],
+            record["velocity_north_fps"],
+            record["velocity_east_fps"],
+            record["velocity_down_fps"],
+            record["target_altitude_ft"] - altitude,
+            wrap_degrees(record["target_heading_deg"] - record["heading_true_deg"]),
+        ],
+        dtype=np.float32,
+    )
 
 
 class C172Env(gym.Env[np.ndarray, np.ndarray]):

@@ -8,7 +8,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import sim
-from sim.c172 import ACTION_FIELDS, OBSERVATION_FIELDS, C172Env, action_to_controls
+from sim.c172 import (
+    ACTION_FIELDS,
+    OBSERVATION_FIELDS,
+    C172Env,
+    action_to_controls,
+    observation_from_telemetry,
+)
 from sim.tasks import TASKS
 
 CRUISE = np.array([0.0, 0.0, 0.0, 0.5], dtype=np.float32)
@@ -345,3 +351,14 @@ def test_make_vec_steps_a_batch_with_autoreset():
     assert truncated.all()
     assert not terminated.any()
     envs.close()
+
+
+def test_observation_rebuilt_from_telemetry_matches_the_env(make_env):
+    env = make_env("steps")
+    obs, _ = env.reset(seed=4)
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        obs, *_ = env.step(rng.uniform(-0.3, 0.3, 4))
+        np.testing.assert_allclose(
+            observation_from_telemetry(env.telemetry()), obs, rtol=1e-5, atol=1e-3
+        )

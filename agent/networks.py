@@ -1,0 +1,100 @@
+"""The networks every on-policy agent here uses: a diagonal Gaussian actor and a value critic.
+
+The actor follows seed 002's design (a mean head and a standard-deviation head), with one
+independent Gaussian per action instead of one shared by all four: the standard deviation is
+state-dependent, ``softplus(head(x)) + min_std``, so the policy can be sure in steady flight
+and explore after a target change. Sampled actions are *not* squashed: the env clips them to
+[-1, 1] and the unclipped sample is what the log-probability is taken of (the 37 PPO details,
+continuous-action detail 5). Actor and critic are separate Tanh MLPs, orthogonally
+initialised (hidden sqrt(2), mean head 0.01, value head 1), as SB3 and CleanRL do.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.distributions import Normal
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Sizes of the actor and critic MLPs, and the range of the actor's standard deviation."""
+
+    hidden: tuple[int, ...] = (64, 64)
+    init_std: float = 0.5
+    min_std: float = 0.02
+
+    def __post_init__(self) -> None:
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ValueError(f"hidden sizes must be positive, got {self.hidden}")
+        if not 0.0 < self.min_std < self.init_std:
+            raise ValueError("need 0 < min_std < init_std")
+
+
+def layer(n_in: int, n_out: int, gain: float) -> nn.Linear:
+    linear = nn.Linear(n_in, n_out)
+    nn.init.orthogonal_(linear.weight, gain)
+    nn.init.zeros_(linear.bias)
+    return linear
+
+
+def mlp(n_in: int, hidden: tuple[int, ...]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for width in hidden:
+        layers += [layer(n_in, width, math.sqrt(2.0)), nn.Tanh()]
+        n_in = width
+    return nn.Sequential(*layers)
+
+
+class GaussianActor(nn.Module):
+    """``obs -> Normal(mean(obs), std(obs))``, one independent Gaussian per action."""
+
+    def __init__(self, obs_dim: int, act_dim: int, config: NetworkConfig) -> None:
+        super().__init__()
+        self.trunk = mlp(obs_dim, config.hidden)
+        self.mean = layer(config.hidden[-1], act_dim, 0.01)
+        self.std = layer(config.hidden[-1], act_dim, 0.01)
+        self.min_std = config.min_std
+        # softplus(bias) + min_std = init_std at initialisation.
+        excess = config.init_std - config.min_std
+        nn.init.constant_(self.std.bias, math.log(math.expm1(excess)))
+
+    def forward(self, obs: torch.Tensor) -> Normal:
+        features = self.trunk(obs)
+        std = nn.functional.softplus(self.std(features)) + self.min_std
+        return Normal(self.mean(features), std)
+
+    def act(self, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
+        distribution = self(obs)
+        return distribution.mean if deterministic else distribution.sample()
+
+
+class Critic(nn.Module):
+    """``obs -> V(obs)``."""
+
+    def __init__(self, obs_dim: int, config: NetworkConfig) -> None:
+        super().__init__()
+        self.net = nn.Sequential(mlp(obs_dim, config.hidden), layer(config.hidden[-1], 1, 1.0))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs).squeeze(-1)
+
+
+class ActorCritic(nn.Module):
+    """The actor and the critic, trained together by A2C and PPO."""
+
+    def __init__(self, obs_dim: int, act_dim: int, config: NetworkConfig) -> None:
+        super().__init__()
+        self.actor = GaussianActor(obs_dim, act_dim, config)
+        self.critic = Critic(obs_dim, config)
+
+    def evaluate(
+        self, obs: torch.Tensor, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Log-probabilities (summed over action dimensions), entropies and values."""
+        distribution = self.actor(obs)
+        log_prob = distribution.log_prob(actions).sum(-1)
+        return log_prob, distribution.entropy().sum(-1), self.critic(obs)

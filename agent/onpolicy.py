@@ -1,0 +1,286 @@
+"""What A2C and PPO share: their common settings, rollout collection and GAE(lambda).
+
+Collection runs any Gymnasium vector env with next-step autoreset: the local
+``gymnasium.make_vec`` env and :class:`bridge.client.RemoteVectorEnv` alike. In that mode the
+step that ends an episode returns the episode's real final observation, and the *next* step
+ignores its action and returns the reset observation with reward 0. So:
+
+* ``obs[t + 1]`` is always what step ``t`` returned, and the value of a truncated episode's final
+  state, ``V(obs[t + 1])``, is already in the rollout: truncation bootstraps from it, and only
+  termination cuts the return (``r + gamma * V(s') * (1 - terminated)``).
+* The reset steps are not transitions of the policy: they are masked out of every loss
+  (``Rollout.valid``).
+
+Targets and advantages are computed under ``torch.no_grad`` from stored values and are plain
+data in the losses: the critic's target does not move with the critic's own gradient step
+(the "moving target" bug of seed 000), and the policy gradient cannot flow into the critic.
+
+With discount ``gamma`` at an agent rate of ``f`` Hz the return looks about
+``1 / (1 - gamma)`` steps, ``1 / ((1 - gamma) f)`` seconds ahead: 10 s for 0.99 at 10 Hz, long
+enough to see a climb through a 300 ft offset pay off, short enough to learn quickly.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from agent.networks import ActorCritic, NetworkConfig
+from agent.normalization import RunningNormalizer
+
+
+@dataclass(frozen=True)
+class OnPolicyConfig:
+    """Settings A2C and PPO share. ``num_envs * n_steps`` transitions make one update.
+
+    ``temporal_smoothness`` and ``spatial_smoothness`` weigh CAPS's action-smoothness
+    regularisers (Mysore et al., 2021, "Regularizing action policies for smooth control"):
+    the squared change of the mean action between consecutive observations, and between an
+    observation and a copy perturbed by Gaussian noise of ``spatial_noise`` (in normalised
+    units). They make the deterministic policy smooth without changing the env or its reward.
+    """
+
+    num_envs: int = 16
+    n_steps: int = 8
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    learning_rate: float = 7e-4
+    anneal_lr: bool = False
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    temporal_smoothness: float = 0.0
+    spatial_smoothness: float = 0.0
+    spatial_noise: float = 0.05
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+
+    def __post_init__(self) -> None:
+        if self.num_envs < 1 or self.n_steps < 1:
+            raise ValueError("num_envs and n_steps must be >= 1")
+        if not 0.0 < self.gamma < 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
+            raise ValueError("need 0 < gamma < 1 and 0 <= gae_lambda <= 1")
+        if self.learning_rate <= 0.0 or self.max_grad_norm <= 0.0:
+            raise ValueError("learning_rate and max_grad_norm must be positive")
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.n_steps
+
+    def horizon_s(self, agent_hz: float) -> float:
+        """How far ahead the discounted return looks, in seconds: ``1 / ((1 - gamma) f)``."""
+        return 1.0 / ((1.0 - self.gamma) * agent_hz)
+
+
+@dataclass
+class Rollout:
+    """``n_steps`` x ``num_envs`` transitions, with the advantages and value targets."""
+
+    obs: torch.Tensor  # normalised, (T, N, obs_dim)
+    next_obs: torch.Tensor  # normalised observation each step returned, (T, N, obs_dim)
+    actions: torch.Tensor  # the unclipped samples, (T, N, act_dim)
+    log_probs: torch.Tensor  # (T, N)
+    values: torch.Tensor  # (T, N)
+    advantages: torch.Tensor  # (T, N)
+    returns: torch.Tensor  # advantages + values: the critic's targets, (T, N)
+    valid: torch.Tensor  # False on the reset steps of next-step autoreset, (T, N)
+
+    def flat(self) -> dict[str, torch.Tensor]:
+        """The valid transitions, flattened to one batch dimension."""
+        mask = self.valid.reshape(-1)
+        return {
+            name: getattr(self, name).reshape(mask.shape[0], *getattr(self, name).shape[2:])[mask]
+            for name in (
+                "obs",
+                "next_obs",
+                "actions",
+                "log_probs",
+                "values",
+                "advantages",
+                "returns",
+            )
+        }
+
+
+def smoothness_penalty(
+    model: ActorCritic,
+    obs: torch.Tensor,
+    next_obs: torch.Tensor,
+    config: OnPolicyConfig,
+) -> torch.Tensor:
+    """CAPS's temporal and spatial smoothness terms, weighted (0 when both weights are 0)."""
+    penalty = torch.zeros(())
+    if config.temporal_smoothness == 0.0 and config.spatial_smoothness == 0.0:
+        return penalty
+    mean = model.actor(obs).mean
+    if config.temporal_smoothness > 0.0:
+        change = mean - model.actor(next_obs).mean
+        penalty = penalty + config.temporal_smoothness * change.pow(2).sum(-1).mean()
+    if config.spatial_smoothness > 0.0:
+        nearby = obs + config.spatial_noise * torch.randn_like(obs)
+        change = mean - model.actor(nearby).mean
+        penalty = penalty + config.spatial_smoothness * change.pow(2).sum(-1).mean()
+    return penalty
+
+
+def gae(
+    rewards: np.ndarray,
+    values: np.ndarray,
+    next_values: np.ndarray,
+    terminated: np.ndarray,
+    dones: np.ndarray,
+    gamma: float,
+    gae_lambda: float,
+) -> np.ndarray:
+    """GAE(lambda) advantages, shape (T, N).
+
+    ``next_values[t]`` is ``V`` of the observation step ``t`` returned (its final observation
+    when the episode ended there). ``terminated`` cuts the bootstrap; ``dones`` (terminated or
+    truncated) cuts the sum across episodes.
+    """
+    advantages = np.zeros_like(rewards)
+    running = np.zeros(rewards.shape[1], dtype=rewards.dtype)
+    for t in reversed(range(rewards.shape[0])):
+        delta = rewards[t] + gamma * next_values[t] * (1.0 - terminated[t]) - values[t]
+        running = delta + gamma * gae_lambda * (1.0 - dones[t]) * running
+        advantages[t] = running
+    return advantages
+
+
+@dataclass
+class EpisodeStats:
+    """Episodes finished during collection: return, length and fraction of steps in band."""
+
+    returns: list[float] = field(default_factory=list)
+    lengths: list[int] = field(default_factory=list)
+    in_band: list[float] = field(default_factory=list)
+    failures: int = 0
+
+    def summary(self) -> dict[str, float | None]:
+        def mean(values: list[float]) -> float | None:
+            return float(np.mean(values)) if values else None
+
+        in_band = mean(self.in_band)
+        return {
+            "episodes": len(self.returns),
+            "mean_return": mean(self.returns),
+            "mean_length": mean([float(n) for n in self.lengths]),
+            "in_band_pct": None if in_band is None else 100.0 * in_band,
+            "failures": self.failures,
+        }
+
+
+def info_flags(infos: dict[str, Any], key: str, n: int) -> np.ndarray:
+    """A boolean per env from a vector env's info dict (False where the key is absent)."""
+    if key not in infos:
+        return np.zeros(n, dtype=bool)
+    return np.asarray(infos[key], dtype=bool) & np.asarray(infos.get(f"_{key}", True), bool)
+
+
+class RolloutCollector:
+    """Steps ``envs`` with the current policy and returns :class:`Rollout` objects.
+
+    Holds the state that carries over between rollouts: the last observation, which envs are
+    due a reset step, and each env's running episode statistics.
+    """
+
+    def __init__(
+        self,
+        envs: gym.vector.VectorEnv,
+        model: ActorCritic,
+        normalizer: RunningNormalizer,
+        config: OnPolicyConfig,
+        seed: int,
+    ) -> None:
+        self.envs, self.model, self.normalizer, self.config = envs, model, normalizer, config
+        n = envs.num_envs
+        self.obs, _ = envs.reset(seed=seed)
+        self.resetting = np.zeros(n, dtype=bool)
+        self._return = np.zeros(n)
+        self._length = np.zeros(n, dtype=np.int64)
+        self._in_band = np.zeros(n, dtype=np.int64)
+        self.low = envs.single_action_space.low
+        self.high = envs.single_action_space.high
+
+    def collect(self, on_step: Callable[[], None] | None = None) -> tuple[Rollout, EpisodeStats]:
+        config, n, t_max = self.config, self.envs.num_envs, self.config.n_steps
+        obs_dim = self.envs.single_observation_space.shape[0]
+        act_dim = self.envs.single_action_space.shape[0]
+        obs_buf = np.zeros((t_max, n, obs_dim), dtype=np.float32)
+        next_obs_buf = np.zeros((t_max, n, obs_dim), dtype=np.float32)
+        act_buf = np.zeros((t_max, n, act_dim), dtype=np.float32)
+        logp_buf, value_buf, reward_buf = (np.zeros((t_max, n), np.float32) for _ in range(3))
+        next_value_buf = np.zeros((t_max, n), dtype=np.float32)
+        terminated_buf, done_buf = np.zeros((t_max, n)), np.zeros((t_max, n))
+        valid_buf = np.zeros((t_max, n), dtype=bool)
+        stats = EpisodeStats()
+        obs = self.normalizer(self.obs)
+        for t in range(t_max):
+            with torch.no_grad():
+                obs_tensor = torch.from_numpy(obs)
+                distribution = self.model.actor(obs_tensor)
+                action = distribution.sample()
+                logp_buf[t] = distribution.log_prob(action).sum(-1).numpy()
+                value_buf[t] = self.model.critic(obs_tensor).numpy()
+            obs_buf[t], act_buf[t] = obs, action.numpy()
+            valid_buf[t] = ~self.resetting
+            raw_obs, reward, terminated, truncated, infos = self.envs.step(
+                np.clip(act_buf[t], self.low, self.high)
+            )
+            done = terminated | truncated
+            reward_buf[t], terminated_buf[t], done_buf[t] = reward, terminated, done
+            self._track(reward, done, terminated, info_flags(infos, "in_band", n), stats)
+            self.resetting = done
+            self.obs = raw_obs
+            obs = next_obs_buf[t] = self.normalizer(raw_obs)
+            if t > 0:
+                next_value_buf[t - 1] = value_buf[t]
+            if on_step is not None:
+                on_step()
+        with torch.no_grad():
+            next_value_buf[-1] = self.model.critic(torch.from_numpy(obs)).numpy()
+        advantages = gae(
+            reward_buf,
+            value_buf,
+            next_value_buf,
+            terminated_buf,
+            done_buf,
+            config.gamma,
+            config.gae_lambda,
+        )
+        rollout = Rollout(
+            obs=torch.from_numpy(obs_buf),
+            next_obs=torch.from_numpy(next_obs_buf),
+            actions=torch.from_numpy(act_buf),
+            log_probs=torch.from_numpy(logp_buf),
+            values=torch.from_numpy(value_buf),
+            advantages=torch.from_numpy(advantages),
+            returns=torch.from_numpy(advantages + value_buf),
+            valid=torch.from_numpy(valid_buf),
+        )
+        return rollout, stats
+
+    def _track(
+        self,
+        reward: np.ndarray,
+        done: np.ndarray,
+        terminated: np.ndarray,
+        in_band: np.ndarray,
+        stats: EpisodeStats,
+    ) -> None:
+        live = ~self.resetting
+        self._return += np.where(live, reward, 0.0)
+        self._length += live
+        self._in_band += live & in_band
+        for i in np.flatnonzero(done & live):
+            stats.returns.append(float(self._return[i]))
+            stats.lengths.append(int(self._length[i]))
+            stats.in_band.append(self._in_band[i] / max(1, self._length[i]))
+            stats.failures += int(terminated[i])
+        self._return[done] = 0.0
+        self._length[done] = 0
+        self._in_band[done] = 0

@@ -1,0 +1,140 @@
+"""A trained policy as a small file, and the object scripts fly with.
+
+A policy file holds only what acting needs: the actor's weights, the frozen observation
+normaliser and a few facts about how it was trained. It is a ``torch.save`` of plain tensors,
+numbers and strings, loaded with ``weights_only=True`` (no pickled code runs on load)::
+
+    from agent import load_policy
+    policy = load_policy("agent/policies/c172.pt")
+    action = policy.act(obs)                 # one observation -> one action
+    actions = policy.act(batch_of_obs)       # (N, obs_dim) -> (N, act_dim)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from agent.networks import GaussianActor, NetworkConfig
+from agent.normalization import RunningNormalizer
+
+POLICY_FORMAT = "skybridge-gaussian-policy/1"
+
+
+class GaussianPolicy:
+    """A Gaussian actor behind its frozen observation normaliser.
+
+    ``act`` takes one observation or a batch; the deterministic action is the Gaussian's mean.
+    Actions are clipped to the action bounds, as the env would clip them.
+    """
+
+    batched = True
+
+    def __init__(
+        self,
+        actor: GaussianActor,
+        normalizer: RunningNormalizer,
+        low: np.ndarray,
+        high: np.ndarray,
+        metadata: dict[str, Any],
+    ) -> None:
+        self.actor, self.normalizer = actor.eval(), normalizer
+        self.normalizer.training = False
+        self.low, self.high = low.astype(np.float32), high.astype(np.float32)
+        self.metadata = metadata
+        self._generator = torch.Generator().manual_seed(int(metadata.get("seed", 0)))
+
+    @property
+    def name(self) -> str:
+        return str(self.metadata.get("name", "policy"))
+
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float32)
+        single = obs.ndim == 1
+        batch = torch.from_numpy(self.normalizer(obs[None] if single else obs))
+        with torch.no_grad():
+            distribution = self.actor(batch)
+            if deterministic:
+                action = distribution.mean
+            else:
+                noise = torch.randn(distribution.mean.shape, generator=self._generator)
+                action = distribution.mean + distribution.stddev * noise
+        action = np.clip(action.numpy(), self.low, self.high)
+        return action[0] if single else action
+
+
+def save_policy(
+    path: str | Path,
+    actor: GaussianActor,
+    network: NetworkConfig,
+    normalizer: RunningNormalizer,
+    low: np.ndarray,
+    high: np.ndarray,
+    metadata: dict[str, Any],
+) -> Path:
+    """Write a policy file atomically (a temporary file in the same folder, then a rename)."""
+    state = {
+        "format": POLICY_FORMAT,
+        "network": dataclasses.asdict(network),
+        "obs_dim": int(normalizer.mean.shape[0]),
+        "act_dim": int(low.shape[0]),
+        "actor": actor.state_dict(),
+        "normalizer": normalizer.state_tensors(),
+        "low": torch.as_tensor(low),
+        "high": torch.as_tensor(high),
+        "metadata": metadata,
+    }
+    return atomic_save(state, path)
+
+
+def atomic_save(state: dict[str, Any], path: str | Path) -> Path:
+    """``torch.save`` to ``path`` so that a crash leaves either the old file or the new one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as file:
+            torch.save(state, file)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_file(path: str | Path, expected_format: str) -> dict[str, Any]:
+    """Load a Skybridge torch file safely; raise ``ValueError`` for anything else."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ValueError(f"{path}: not a readable Skybridge file ({exc})") from None
+    if not isinstance(state, dict) or state.get("format") != expected_format:
+        found = state.get("format") if isinstance(state, dict) else type(state).__name__
+        raise ValueError(f"{path}: expected a {expected_format} file, found {found!r}")
+    return state
+
+
+def load_policy(path: str | Path) -> GaussianPolicy:
+    """Load a policy file written by :func:`save_policy` (or by ``skybridge agent train``)."""
+    state = load_file(path, POLICY_FORMAT)
+    network = NetworkConfig(**{**state["network"], "hidden": tuple(state["network"]["hidden"])})
+    actor = GaussianActor(state["obs_dim"], state["act_dim"], network)
+    actor.load_state_dict(state["actor"])
+    normalizer = RunningNormalizer((state["obs_dim"],))
+    normalizer.load_state_dict(
+        {k: v.numpy() if k in ("mean", "var") else float(v) for k, v in state["normalizer"].items()}
+    )
+    return GaussianPolicy(
+        actor, normalizer, state["low"].numpy(), state["high"].numpy(), state["metadata"]
+    )

@@ -1,0 +1,176 @@
+"""Training A2C or PPO on any vector env, with checkpoints that resume exactly.
+
+:class:`Trainer` owns the networks, the observation normaliser, the update rule and the
+counters; :meth:`Trainer.train` alternates rollouts and updates until a step budget is spent
+or ``should_stop`` says so. A checkpoint holds everything that decides what training does next
+(networks, optimiser moments, normaliser statistics, counters, random-generator states and the
+history of figures), written atomically, so a resumed run continues with the same state and
+step count. The envs themselves cannot be captured (JSBSim's state is not serialisable, and a
+bridged aircraft belongs to its bridge), so a resumed run starts fresh episodes, reset with a
+seed derived from the run's seed and update count: resuming twice from one checkpoint gives
+bit-identical results.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from agent.a2c import A2C, A2CConfig
+from agent.networks import ActorCritic, NetworkConfig
+from agent.normalization import RunningNormalizer
+from agent.onpolicy import OnPolicyConfig, RolloutCollector
+from agent.policy import atomic_save, load_file, save_policy
+from agent.ppo import PPO, PPOConfig
+
+CHECKPOINT_FORMAT = "skybridge-checkpoint/1"
+CONFIGS: dict[str, type[OnPolicyConfig]] = {"a2c": A2CConfig, "ppo": PPOConfig}
+
+
+def make_config(algo: str, **overrides: Any) -> OnPolicyConfig:
+    """The default config of ``algo`` (``"a2c"`` or ``"ppo"``) with ``overrides``."""
+    if algo not in CONFIGS:
+        raise ValueError(f"unknown algorithm {algo!r}; expected one of {sorted(CONFIGS)}")
+    network = overrides.pop("network", None)
+    if isinstance(network, dict):
+        network = NetworkConfig(**{**network, "hidden": tuple(network.get("hidden", (64, 64)))})
+    fields = {f.name for f in dataclasses.fields(CONFIGS[algo])}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"unknown {algo} settings {unknown}; expected some of {sorted(fields)}")
+    if network is not None:
+        overrides["network"] = network
+    return CONFIGS[algo](**overrides)
+
+
+class Trainer:
+    """Trains ``algo`` with ``config`` on ``envs`` (a next-step-autoreset vector env).
+
+    ``observation_bounds`` (one ``(low, high)`` per observation) clip the policy's inputs before
+    normalisation; see :class:`agent.normalization.RunningNormalizer`.
+    """
+
+    def __init__(
+        self,
+        envs: gym.vector.VectorEnv,
+        algo: str,
+        config: OnPolicyConfig,
+        seed: int = 0,
+        observation_bounds: Sequence[tuple[float, float]] | None = None,
+    ) -> None:
+        if envs.num_envs != config.num_envs:
+            raise ValueError(
+                f"config wants {config.num_envs} envs, the vector env has {envs.num_envs}"
+            )
+        self.envs, self.algo, self.config, self.seed = envs, algo, config, seed
+        obs_dim = envs.single_observation_space.shape[0]
+        act_dim = envs.single_action_space.shape[0]
+        torch.manual_seed(seed)
+        self.model = ActorCritic(obs_dim, act_dim, config.network)
+        self.normalizer = RunningNormalizer((obs_dim,), observation_bounds)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.algorithm = (
+            PPO(self.model, config, self.generator)
+            if isinstance(config, PPOConfig)
+            else A2C(self.model, config)
+        )
+        self.global_step = 0
+        self.updates = 0
+        self.history: list[dict[str, Any]] = []
+        self._collector: RolloutCollector | None = None
+
+    def train(
+        self,
+        total_steps: int,
+        on_update: Callable[[dict[str, Any]], None] | None = None,
+        should_stop: Callable[[], bool] = lambda: False,
+        on_step: Callable[[], None] | None = None,
+    ) -> None:
+        """Run updates until ``global_step >= total_steps`` or ``should_stop()`` (checked
+        after every update, so training stops at a consistent point)."""
+        if self._collector is None:
+            self._collector = RolloutCollector(
+                self.envs,
+                self.model,
+                self.normalizer,
+                self.config,
+                seed=self.seed + 1_000_003 * self.updates,
+            )
+        while self.global_step < total_steps and not should_stop():
+            started = time.perf_counter()
+            if self.config.anneal_lr:
+                fraction = 1.0 - self.global_step / total_steps
+                for group in self.algorithm.optimizer.param_groups:
+                    group["lr"] = fraction * self.config.learning_rate
+            rollout, stats = self._collector.collect(on_step)
+            losses = self.algorithm.update(rollout)
+            self.global_step += self.config.batch_size
+            self.updates += 1
+            record = {
+                "update": self.updates,
+                "global_step": self.global_step,
+                "steps_per_s": self.config.batch_size / (time.perf_counter() - started),
+                **stats.summary(),
+                "losses": losses,
+            }
+            self.history.append(record)
+            if on_update is not None:
+                on_update(record)
+
+    # -- checkpoints and policies ---------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "algo": self.algo,
+            "config": dataclasses.asdict(self.config),
+            "seed": self.seed,
+            "global_step": self.global_step,
+            "updates": self.updates,
+            "model": self.model.state_dict(),
+            "optimizer": self.algorithm.optimizer.state_dict(),
+            "normalizer": self.normalizer.state_tensors(),
+            "torch_rng": torch.get_rng_state(),
+            "shuffle_rng": self.generator.get_state(),
+            "history": self.history,
+        }
+
+    def save_checkpoint(self, path: str | Path) -> Path:
+        """Write the whole training state to ``path`` atomically."""
+        return atomic_save(self.state_dict(), path)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, envs: gym.vector.VectorEnv) -> Trainer:
+        """Rebuild a trainer from :meth:`save_checkpoint`'s file, to train on ``envs``."""
+        state = load_file(path, CHECKPOINT_FORMAT)
+        trainer = cls(
+            envs, state["algo"], make_config(state["algo"], **state["config"]), state["seed"]
+        )
+        trainer.model.load_state_dict(state["model"])
+        trainer.algorithm.optimizer.load_state_dict(state["optimizer"])
+        trainer.normalizer.load_state_dict(state["normalizer"])
+        torch.set_rng_state(state["torch_rng"])
+        trainer.generator.set_state(state["shuffle_rng"])
+        trainer.global_step, trainer.updates = state["global_step"], state["updates"]
+        trainer.history = list(state["history"])
+        return trainer
+
+    def save_policy(self, path: str | Path, **metadata: Any) -> Path:
+        """Write the actor and the normaliser as a policy file (see :mod:`agent.policy`)."""
+        space = self.envs.single_action_space
+        return save_policy(
+            path,
+            self.model.actor,
+            self.config.network,
+            self.normalizer,
+            np.asarray(space.low),
+            np.asarray(space.high),
+            {"algo": self.algo, "seed": self.seed, "global_step": self.global_step, **metadata},
+        )
