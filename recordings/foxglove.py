@@ -240,7 +240,8 @@ def _cube(centre: tuple[float, ...], size: tuple[float, ...], color: Color) -> C
 @dataclass
 class _Aircraft:
     color: Color
-    last_fix_s: float | None = None
+    last_fix_s: float | None = None  # simulated time of the last fix
+    last_fix_ns: int = 0  # and its stamp_ns
     last_scene_ns: int | None = None
 
 
@@ -250,41 +251,55 @@ class Deriver:
 
     Location and transform go out at most ``hz`` times per simulated second per aircraft (by
     the telemetry's ``time_s``, or the message's ``stamp_ns`` without it), so a lockstep flight
-    that runs far faster than real time keeps its whole track; the scene model goes out once a
-    second of ``stamp_ns``; events always. The result depends on the payloads and their order
-    only, so a replayed stream derives the same messages.
+    that runs far faster than real time keeps its track, and at most ``budget_hz`` times per
+    second of ``stamp_ns`` over all aircraft (shared evenly), so lockstep training at
+    thousands of steps a second does not pay for a view nobody can follow at that speed. The
+    first state of an episode always gets its fix. The scene model goes out once a second of
+    ``stamp_ns``; events always. The result depends on the payloads and their order only, so a
+    replayed stream derives the same messages.
     """
 
     hz: float = 10.0
+    budget_hz: float = 2000.0
     origin: tuple[float, float] | None = None  # latitude, longitude of the map frame's origin
     _aircraft: dict[str, _Aircraft] = field(default_factory=dict)
 
+    def _fix_due(self, craft: _Aircraft, clock: float, now: int) -> bool:
+        last = craft.last_fix_s
+        if last is not None and clock >= last:  # (a clock going back is a new episode)
+            if clock - last < 1.0 / self.hz - 1e-6:
+                return False
+            if now - craft.last_fix_ns < len(self._aircraft) * 1e9 / self.budget_hz:
+                return False
+        craft.last_fix_s, craft.last_fix_ns = clock, now
+        return True
+
     def state(self, key: str, state: State) -> list[Derived]:
         t = state.telemetry
+        name = aircraft_of(key)
+        craft = self._aircraft.get(name)
+        if craft is None:
+            if "latitude_deg" not in t:
+                return []  # not a sim with a position
+            craft = self._aircraft[name] = _Aircraft(_PALETTE[len(self._aircraft) % 4])
+        now = state.stamp_ns
+        out: list[Derived] = []
+        if craft.last_scene_ns is None or now - craft.last_scene_ns >= 1_000_000_000:
+            craft.last_scene_ns = now
+            out.append(self._scene(name, now, craft.color))
+        clock = t.get("time_s")
+        clock = float(clock) if isinstance(clock, int | float) else now / 1e9
+        if not self._fix_due(craft, clock, now):
+            return out
         try:
             lat, lon = float(t["latitude_deg"]), float(t["longitude_deg"])
             alt_m = float(t["altitude_ft"]) * FT_TO_M
             heading = float(t["heading_true_deg"])
             pitch, roll = float(t["pitch_deg"]), float(t["roll_deg"])
         except (KeyError, TypeError, ValueError):
-            return []  # not a sim with a position
-        name = aircraft_of(key)
-        craft = self._aircraft.get(name)
-        if craft is None:
-            craft = self._aircraft[name] = _Aircraft(_PALETTE[len(self._aircraft) % 4])
-        now = state.stamp_ns
-        out: list[Derived] = []
+            return out
         if self.origin is None:
             self.origin = (lat, lon)
-        if craft.last_scene_ns is None or now - craft.last_scene_ns >= 1_000_000_000:
-            craft.last_scene_ns = now
-            out.append(self._scene(name, now, craft.color))
-        clock = t.get("time_s")
-        clock = now / 1e9 if not isinstance(clock, int | float) else float(clock)
-        last = craft.last_fix_s
-        if last is not None and 0.0 <= clock - last < 1.0 / self.hz - 1e-6:
-            return out  # too soon after the previous fix (a clock going back is a new episode)
-        craft.last_fix_s = clock
         stamp = Time.from_ns(now)
         fps = FT_TO_M
         velocity = Vector3(

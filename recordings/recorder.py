@@ -74,6 +74,7 @@ from recordings.channels import (
 LIBRARY = f"skybridge-recorder/{PROTOCOL_VERSION} mcap-python/{mcap.__version__}"
 METADATA_NAME = "skybridge.recording"
 _STOP = object()
+_QUIET_S = 0.05
 _SEQUENCE_MASK = 0xFFFFFFFF
 
 
@@ -89,6 +90,7 @@ class RecorderConfig:
     chunk_bytes: int = 256 * 1024  # uncompressed chunk size before a chunk is closed early
     foxglove: bool = True  # derive Foxglove well-known channels
     foxglove_hz: float = 10.0  # location and transform per aircraft and simulated second
+    foxglove_budget_hz: float = 2000.0  # ... and per wall-clock second over all aircraft
     max_queue: int = 1_000_000  # samples waiting for the writer; beyond, they are dropped
     fsync: bool = False  # also fsync at every flush (power loss, not just a killed process)
 
@@ -99,8 +101,8 @@ class RecorderConfig:
             raise ValueError(f"rotate_s must be positive, got {self.rotate_s}")
         if not 0 < self.flush_s <= 1.0:
             raise ValueError(f"flush_s must be in (0, 1] seconds, got {self.flush_s}")
-        if self.foxglove_hz <= 0:
-            raise ValueError(f"foxglove_hz must be positive, got {self.foxglove_hz}")
+        if self.foxglove_hz <= 0 or self.foxglove_budget_hz <= 0:
+            raise ValueError("foxglove_hz and foxglove_budget_hz must be positive")
         for key in self.keys:
             try:
                 zenoh.KeyExpr(key)
@@ -181,12 +183,15 @@ class Recorder:
         self._thread: threading.Thread | None = None
         self._channels: dict[str, _Channel] = {}
         self._schemas: dict[str, bytes] = {}
-        self._deriver = foxglove.Deriver(hz=self.config.foxglove_hz)
+        self._deriver = foxglove.Deriver(
+            hz=self.config.foxglove_hz, budget_hz=self.config.foxglove_budget_hz
+        )
         self._file: _File | None = None
         self._dequeued = self._written = self._invalid = self._derived = 0
         self._dropped = 0
         self._drop_lock = threading.Lock()
         self._failed = False
+        self._closed = False  # the writer has finished: later samples count as dropped
         self.error = ""
 
     # -- lifecycle ------------------------------------------------------------------------------
@@ -238,7 +243,7 @@ class Recorder:
     # -- the subscriber: cheap, never blocks ----------------------------------------------------
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        if self._failed or self._queue.qsize() >= self.config.max_queue:
+        if self._closed or self._failed or self._queue.qsize() >= self.config.max_queue:
             with self._drop_lock:
                 self._dropped += 1
             return
@@ -249,6 +254,7 @@ class Recorder:
     def _run(self) -> None:
         flush_s = self.config.flush_s
         deadline: float | None = None  # when the oldest unflushed message must be flushed
+        stopping = False
         since_check = 0
         while True:
             timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
@@ -257,7 +263,14 @@ class Recorder:
             except queue.Empty:
                 item = None
             if item is _STOP:
-                break
+                if stopping:
+                    break
+                # Deliveries under way when the subscribers were undeclared still arrive:
+                # give them a moment, then write what came before stopping.
+                stopping = True
+                time.sleep(_QUIET_S)
+                self._queue.put(_STOP)
+                continue
             if self._failed:
                 if item is not None:
                     self._dequeued += 1
@@ -280,6 +293,18 @@ class Recorder:
                     self._maybe_rotate()
             except Exception as exc:  # disk full, file removed...: stop writing, keep counting
                 self._fail(exc)
+        self._closed = True
+        while True:  # anything a callback queued while the writer was stopping
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if item is not _STOP and not self._failed:
+                self._dequeued += 1
+                try:
+                    self._write(*item)
+                except Exception as exc:
+                    self._fail(exc)
         self._finish_file()
 
     def _fail(self, exc: Exception) -> None:
@@ -315,7 +340,8 @@ class Recorder:
 
     def _add(self, channel: _Channel, log_time: int, data: bytes, publish_time: int) -> None:
         file = self._file
-        assert file is not None
+        if file is None:  # rotated: the next file starts with its first message
+            file = self._open_file()
         channel_id = file.channels.get(channel.topic)
         if channel_id is None:
             channel_id = self._register(file, channel)
@@ -370,7 +396,7 @@ class Recorder:
         suffix = self.path.suffix or ".mcap"
         return self.path.with_name(f"{self.path.stem}-{len(self.paths):03d}{suffix}")
 
-    def _open_file(self) -> None:
+    def _open_file(self) -> _File:
         path = self._next_path()
         stream = open(path, "wb")  # noqa: SIM115 - closed in _finish_file
         writer = Writer(
@@ -391,10 +417,12 @@ class Recorder:
         writer.flush()  # the header is on disk at once
         self._file = _File(path, stream, writer, time.monotonic())
         self.paths.append(path)
+        return self._file
 
     def _flush(self) -> None:
         file = self._file
-        assert file is not None
+        if file is None:
+            return
         file.writer.flush()
         if self.config.fsync:
             os.fsync(file.stream.fileno())
@@ -407,7 +435,6 @@ class Recorder:
         too_old = config.rotate_s is not None and time.monotonic() - file.opened >= config.rotate_s
         if too_big or too_old:
             self._finish_file()
-            self._open_file()
 
     def _finish_file(self) -> None:
         file, self._file = self._file, None

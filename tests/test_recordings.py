@@ -21,6 +21,7 @@ from bridge.server import Bridge
 from bridge.session import open_session
 from bridge.sims import SIMS
 from recordings.channels import BUS, DERIVED, SOURCE
+from recordings.foxglove import Deriver, LocationFix
 from recordings.inspect import inspect_recording, recover
 from recordings.recorder import Recorder, RecorderConfig, recording
 from recordings.replay import ReplayConfig, replay
@@ -57,7 +58,8 @@ def flight(router_endpoint, tmp_path_factory) -> Path:
     bridge = Bridge(bridge_session, spec, "hold", 2, "rec", "skybridge")
     bridge.start()
     session = open_session(connect=[router_endpoint])
-    with recording(session, path) as recorder:
+    # No wall-clock budget on the Foxglove fixes: every simulated 0.1 s gets one.
+    with recording(session, path, foxglove_budget_hz=1e9) as recorder:
         assert wait_until(lambda: all(bridge._listened))  # the bridge sees the subscriber
         envs = RemoteVectorEnv("c172", 2, connect=[router_endpoint], bridges=["rec"])
         envs.reset(seed=7)
@@ -190,12 +192,35 @@ def test_location_and_transform_follow_the_state(flight):
         assert abs(difference) < 1e-6
 
 
+def test_fixes_follow_simulated_time_within_a_wall_clock_budget():
+    telemetry = {k: 0.0 for k in ("longitude_deg", "altitude_ft", "pitch_deg", "roll_deg")}
+    telemetry |= {"latitude_deg": 47.0, "heading_true_deg": 90.0}
+
+    def fixes(deriver: Deriver, steps: int, dt_ns: int, reset_at: int = -1) -> dict[str, int]:
+        count: dict[str, int] = defaultdict(int)
+        for k in range(steps):
+            i, step = k % 2, k // 2
+            t = 0.1 * (step - reset_at if 0 <= reset_at <= step else step)
+            state = State("b", i, 1, step, False, k * dt_ns, {**telemetry, "time_s": t})
+            for item in deriver.state(f"skybridge/c172/b/{i}/state", state):
+                count[item.topic.rsplit("/", 1)[-1]] += item.type is LocationFix
+        return dict(count)
+
+    # 2 aircraft, a message every 0.1 ms: the 2000/s budget leaves each one fix in 5 states
+    assert fixes(Deriver(hz=10, budget_hz=2000), 2000, 100_000)["location"] == 2 * 200
+    # no budget to speak of: one fix per simulated 1/hz s
+    assert fixes(Deriver(hz=2, budget_hz=1e12), 2000, 100_000)["location"] == 2 * 200
+    assert fixes(Deriver(hz=10, budget_hz=1e12), 2000, 100_000)["location"] == 2000
+    # a new episode (the clock goes back) gets its fix at once
+    assert fixes(Deriver(hz=1, budget_hz=1e12), 40, 1, reset_at=15)["location"] == 2 * 3
+
+
 def test_record_replay_record_gives_the_same_messages_on_every_channel(
     flight, router_endpoint, tmp_path
 ):
     again = tmp_path / "again.mcap"
     session = open_session(connect=[router_endpoint])
-    with Recorder(session, again) as recorder:
+    with Recorder(session, again, foxglove_budget_hz=1e9) as recorder:  # as the original
         stats = replay(session, flight, ReplayConfig(speed=None, wait_s=5.0))
         total = sum(len(v) for k, v in payloads(flight).items() if not k.startswith("foxglove/"))
         assert stats.published == total
@@ -349,7 +374,7 @@ def test_rotation_by_size_and_by_time_gives_finished_files(router_endpoint, tmp_
     session.close()
     assert dropped.received == dropped.dropped == 600
     assert dropped.written == 0
-    assert by_size_stats.written == by_time_stats.written == 600
+    assert by_size_stats.written == by_time_stats.written == 600, (by_size_stats, by_time_stats)
     for recorder in (by_size, by_time):
         assert len(recorder.paths) >= 3, recorder.paths
         assert recorder.paths[0].name.endswith("-000.mcap")

@@ -105,5 +105,6 @@ def test_the_quickstart_demo_records_its_flight_and_says_where(tmp_path):
     found = inspect_recording(mcap)
     counts = {t.topic: t.messages for t in found.topics}
     assert counts["skybridge/c172/embedded/0/state"] == 51  # the reset and 50 steps
-    assert counts["foxglove/c172/embedded/0/location"] == 51
+    # one fix per simulated 0.1 s at most, and at most 2000 per second of wall clock
+    assert 10 <= counts["foxglove/c172/embedded/0/location"] <= 51
     assert [(e.seed, e.steps, e.outcome) for e in found.episodes] == [("0", 50, "time_limit")]
