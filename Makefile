@@ -24,6 +24,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/env_throughput.py
 	$(BIN)/python bench/baseline.py
 	$(BIN)/python bench/bridge_throughput.py
+	$(BIN)/python bench/recorder.py
 
 # The CPU build of PyTorch goes in first, pinned: an unpinned torch would pull a CUDA build.
 $(STAMP): pyproject.toml

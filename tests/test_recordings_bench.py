@@ -1,0 +1,33 @@
+"""The recorder bench runs (in short form); its figures are read by people, not asserted."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+from tests.bus import free_endpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_recorder_bench_reports_rates_drops_and_the_training_ratio():
+    result = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "bench" / "recorder.py"),
+            *("--rates", "2000", "max", "--seconds", "0.5", "--envs", "2"),
+            *("--rounds", "1", "--train-seconds", "0.3", "--router", free_endpoint()),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr
+    rows = [line.split() for line in result.stdout.splitlines() if line.startswith(" ")]
+    rate_rows = [row for row in rows if row[0] in ("2000", "max")]
+    assert len(rate_rows) == 2
+    for row in rate_rows:
+        received, written, dropped = row[2:5]
+        assert int(received) == int(written)  # every received message is in the file
+        assert int(dropped) == 0
+    assert "ratio with / without" in result.stdout
