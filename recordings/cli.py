@@ -47,6 +47,15 @@ def _error(console: Console, message: object) -> int:
     return 2
 
 
+def _file_command(
+    subparsers: argparse._SubParsersAction, name: str, help: str, description: str
+) -> argparse.ArgumentParser:
+    """A subcommand that reads one recording, its first argument."""
+    parser = subparsers.add_parser(name, help=help, description=description)
+    parser.add_argument("file", type=Path, metavar="FILE", help="the MCAP recording")
+    return parser
+
+
 def _add_keys(parser: argparse.ArgumentParser, what: str) -> None:
     parser.add_argument(
         "--keys",
@@ -153,13 +162,13 @@ def run_record(args: argparse.Namespace) -> int:
 
 
 def register_replay(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
+    parser = _file_command(
+        subparsers,
         "replay",
         help="republish a recording onto the bus with its recorded timing",
         description="Publish a recording's bus channels again, payloads unchanged, with the "
         "recorded timing (or faster): live tools and recorders see the same stream.",
     )
-    parser.add_argument("file", type=Path, metavar="FILE", help="the MCAP recording")
     pace = parser.add_mutually_exclusive_group()
     pace.add_argument(
         "--speed", type=float, default=1.0, metavar="X", help="x recorded timing (default 1)"
@@ -218,14 +227,14 @@ def run_replay(args: argparse.Namespace) -> int:
 
 
 def register_inspect(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
+    parser = _file_command(
+        subparsers,
         "inspect",
         help="topics, counts, rates, duration and episodes of a recording; --recover salvages",
         description="Summarise a recording: topics, message counts and rates, duration, and "
         "the episodes with their outcomes. --recover salvages an unfinished file (its writer "
         "was killed) into a valid one and reports what was lost.",
     )
-    parser.add_argument("file", type=Path, metavar="FILE", help="the MCAP recording")
     parser.add_argument("--json", action="store_true", help="print JSON")
     parser.add_argument(
         "--recover", action="store_true", help="salvage an unfinished file into a valid one"
@@ -312,13 +321,13 @@ def _print_inspection(console: Console, found: Inspection) -> None:
 
 
 def register_plot(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
+    parser = _file_command(
+        subparsers,
         "plot",
         help="PNG of altitude / heading / airspeed against target and the four controls",
         description="Plot one aircraft of a recording: altitude and heading against target, "
         "airspeed, and the four controls over time, with the episode boundaries marked.",
     )
-    parser.add_argument("file", type=Path, metavar="FILE", help="the MCAP recording")
     parser.add_argument(
         "-o", "--output", type=Path, default=None, metavar="PNG", help="default FILE.png"
     )
