@@ -181,11 +181,16 @@ def info_flags(infos: dict[str, Any], key: str, n: int) -> np.ndarray:
     return np.asarray(infos[key], dtype=bool) & np.asarray(infos.get(f"_{key}", True), bool)
 
 
+# (previous raw obs, raw obs, infos) -> a reward added to each env's: see agent.sims.
+Shaping = Callable[[np.ndarray, np.ndarray, dict[str, Any]], np.ndarray]
+
+
 class RolloutCollector:
     """Steps ``envs`` with the current policy and returns :class:`Rollout` objects.
 
     Holds the state that carries over between rollouts: the last observation, which envs are
-    due a reset step, and each env's running episode statistics.
+    due a reset step, and each env's running episode statistics. ``shaping``, when given, adds
+    a training-only reward term; the episode statistics report the env's own return.
     """
 
     def __init__(
@@ -195,8 +200,10 @@ class RolloutCollector:
         normalizer: RunningNormalizer,
         config: OnPolicyConfig,
         seed: int,
+        shaping: Shaping | None = None,
     ) -> None:
         self.envs, self.model, self.normalizer, self.config = envs, model, normalizer, config
+        self.shaping = shaping
         n = envs.num_envs
         self.obs, _ = envs.reset(seed=seed)
         self.resetting = np.zeros(n, dtype=bool)
@@ -232,7 +239,10 @@ class RolloutCollector:
                 np.clip(act_buf[t], self.low, self.high)
             )
             done = terminated | truncated
-            reward_buf[t], terminated_buf[t], done_buf[t] = reward, terminated, done
+            shaped = (
+                reward if self.shaping is None else reward + self.shaping(self.obs, raw_obs, infos)
+            )
+            reward_buf[t], terminated_buf[t], done_buf[t] = shaped, terminated, done
             self._track(reward, done, terminated, info_flags(infos, "in_band", n), stats)
             self.resetting = done
             self.obs = raw_obs

@@ -131,10 +131,7 @@ def load_policy(path: str | Path) -> GaussianPolicy:
     network = NetworkConfig(**{**state["network"], "hidden": tuple(state["network"]["hidden"])})
     actor = GaussianActor(state["obs_dim"], state["act_dim"], network)
     actor.load_state_dict(state["actor"])
-    normalizer = RunningNormalizer((state["obs_dim"],))
-    normalizer.load_state_dict(
-        {k: v.numpy() if k in ("mean", "var") else float(v) for k, v in state["normalizer"].items()}
-    )
+    normalizer = RunningNormalizer.from_tensors(state["normalizer"])
     return GaussianPolicy(
         actor, normalizer, state["low"].numpy(), state["high"].numpy(), state["metadata"]
     )

@@ -26,7 +26,7 @@ import torch
 from agent.a2c import A2C, A2CConfig
 from agent.networks import ActorCritic, NetworkConfig
 from agent.normalization import RunningNormalizer
-from agent.onpolicy import OnPolicyConfig, RolloutCollector
+from agent.onpolicy import OnPolicyConfig, RolloutCollector, Shaping
 from agent.policy import atomic_save, load_file, save_policy
 from agent.ppo import PPO, PPOConfig
 
@@ -54,7 +54,8 @@ class Trainer:
     """Trains ``algo`` with ``config`` on ``envs`` (a next-step-autoreset vector env).
 
     ``observation_bounds`` (one ``(low, high)`` per observation) clip the policy's inputs before
-    normalisation; see :class:`agent.normalization.RunningNormalizer`.
+    normalisation; see :class:`agent.normalization.RunningNormalizer`. ``shaping`` adds a
+    training-only reward term (:data:`agent.onpolicy.Shaping`).
     """
 
     def __init__(
@@ -64,6 +65,7 @@ class Trainer:
         config: OnPolicyConfig,
         seed: int = 0,
         observation_bounds: Sequence[tuple[float, float]] | None = None,
+        shaping: Shaping | None = None,
     ) -> None:
         if envs.num_envs != config.num_envs:
             raise ValueError(
@@ -84,6 +86,7 @@ class Trainer:
         self.global_step = 0
         self.updates = 0
         self.history: list[dict[str, Any]] = []
+        self.shaping = shaping
         self._collector: RolloutCollector | None = None
 
     def train(
@@ -102,6 +105,7 @@ class Trainer:
                 self.normalizer,
                 self.config,
                 seed=self.seed + 1_000_003 * self.updates,
+                shaping=self.shaping,
             )
         while self.global_step < total_steps and not should_stop():
             started = time.perf_counter()
@@ -147,12 +151,13 @@ class Trainer:
         return atomic_save(self.state_dict(), path)
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, envs: gym.vector.VectorEnv) -> Trainer:
+    def from_checkpoint(
+        cls, path: str | Path, envs: gym.vector.VectorEnv, shaping: Shaping | None = None
+    ) -> Trainer:
         """Rebuild a trainer from :meth:`save_checkpoint`'s file, to train on ``envs``."""
         state = load_file(path, CHECKPOINT_FORMAT)
-        trainer = cls(
-            envs, state["algo"], make_config(state["algo"], **state["config"]), state["seed"]
-        )
+        config = make_config(state["algo"], **state["config"])
+        trainer = cls(envs, state["algo"], config, state["seed"], shaping=shaping)
         trainer.model.load_state_dict(state["model"])
         trainer.algorithm.optimizer.load_state_dict(state["optimizer"])
         trainer.normalizer.load_state_dict(state["normalizer"])

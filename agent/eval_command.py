@@ -1,0 +1,79 @@
+"""``skybridge agent eval``: a policy beside the PID baseline on the seeded scenario suite."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from rich.console import Console
+
+from agent.evaluation import (
+    PID_BASELINE,
+    SCENARIOS,
+    PolicySpec,
+    acceptance,
+    evaluate_suite,
+    render_table,
+)
+from agent.policy import load_policy
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "eval",
+        help="evaluate a policy beside the PID baseline on the seeded scenarios S1-S3",
+        description="Fly a policy and the classical PID baseline over the same seeded episodes "
+        "of each scenario (S1: the seed task; S2: 8 target steps in 10 minutes; S3: S2 in "
+        "moderate turbulence and 15 kt wind) and print one table of their figures "
+        "(definitions: agent/evaluation.py).",
+    )
+    parser.add_argument("--policy", type=Path, required=True, help="a policy file (policy.pt)")
+    parser.add_argument("--episodes", type=int, default=100, help="per scenario (default 100)")
+    parser.add_argument(
+        "--scenarios",
+        nargs="+",
+        choices=sorted(SCENARIOS),
+        default=sorted(SCENARIOS),
+        help="which scenarios (default all)",
+    )
+    parser.add_argument("--first-seed", type=int, default=0, help="seed of the first episode")
+    parser.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    parser.add_argument("--json", action="store_true", help="print every figure as JSON")
+    parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    console = Console(stderr=args.json)
+    if args.episodes < 1 or args.workers < 1:
+        console.print("[red]error:[/red] --episodes and --workers must be >= 1")
+        return 2
+    try:
+        policy = load_policy(args.policy)  # fail fast, before any worker starts
+    except ValueError as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        return 2
+    suite = evaluate_suite(
+        {policy.name: PolicySpec("file", str(args.policy)), "pid": PID_BASELINE},
+        scenarios=[SCENARIOS[name] for name in args.scenarios],
+        episodes=args.episodes,
+        first_seed=args.first_seed,
+        workers=args.workers,
+        loader=load_policy,
+        progress=not args.json,
+    )
+    report = suite.to_json()
+    report["acceptance"] = acceptance(suite, policy.name)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(report, indent=1))
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    console.print(render_table(suite))
+    failed = [name for name, ok in report["acceptance"].items() if not ok]
+    console.print(
+        "acceptance: all met" if not failed else f"acceptance: not met: {', '.join(failed)}"
+    )
+    return 0

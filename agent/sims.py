@@ -1,0 +1,85 @@
+"""What the agent needs to know about each sim it learns: how to build its local training
+envs, which bridge variant serves the same task over the bus, and how its policy's inputs are
+bounded. A new sim adds one :class:`AgentSim` here."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import sim
+from agent.onpolicy import Shaping
+
+# C172 inputs that are clipped before normalisation (see agent.normalization): altitude errors
+# beyond +-300 ft and heading errors beyond +-45 deg look like the initial offsets of the seed
+# task, so a 2000 ft or 180 deg step is flown like the largest offsets trained on.
+C172_OBSERVATION_BOUNDS = (
+    *[(-float("inf"), float("inf"))] * 9,
+    (-300.0, 300.0),
+    (-45.0, 45.0),
+)
+
+
+def c172_progress(previous: np.ndarray, current: np.ndarray, infos: dict[str, Any]) -> np.ndarray:
+    """Reward progress towards the target: the step's reduction of ``|altitude error|`` per
+    :data:`C172_PROGRESS_ALTITUDE_FT` plus that of ``|heading error|`` per
+    :data:`C172_PROGRESS_HEADING_DEG`.
+
+    The env's reward, ``exp(-|e| / scale)``, is flat far from the target: 1000 ft below it, a
+    climb earns nothing within the 10 s the discount looks ahead, so nothing teaches the policy
+    to climb after a large target step. The progress term has the same slope everywhere and
+    sums over an episode to ``(|e_start| - |e_end|) / scale``: it is bounded, and cannot be
+    farmed by oscillating. A step on which the target changed earns no progress (the errors
+    before and after refer to different targets). Training only: evaluations use the env's
+    reward and figures.
+    """
+    altitude = (np.abs(previous[:, 9]) - np.abs(current[:, 9])) / C172_PROGRESS_ALTITUDE_FT
+    heading = (np.abs(previous[:, 10]) - np.abs(current[:, 10])) / C172_PROGRESS_HEADING_DEG
+    changed = np.asarray(infos.get("target_changed", False), dtype=bool) & np.asarray(
+        infos.get("_target_changed", True), dtype=bool
+    )
+    return np.where(changed, 0.0, altitude + heading)
+
+
+# A climb at 8 ft/s and a standard-rate turn (3 deg/s) each earn 0.02 a step at 10 Hz.
+C172_PROGRESS_ALTITUDE_FT = 40.0
+C172_PROGRESS_HEADING_DEG = 15.0
+
+
+@dataclass(frozen=True)
+class AgentSim:
+    """How to train a policy for one sim."""
+
+    name: str
+    train_variant: str
+    make_envs: Callable[[str, int], gym.vector.VectorEnv]
+    observation_bounds: tuple[tuple[float, float], ...] | None = None
+    shaping: Shaping | None = None
+
+
+def _c172_envs(variant: str, num_envs: int) -> gym.vector.VectorEnv:
+    return gym.make_vec(sim.C172_ENV_ID, num_envs, vectorization_mode="sync", task=variant)
+
+
+AGENT_SIMS: dict[str, AgentSim] = {
+    "c172": AgentSim(
+        name="c172",
+        train_variant="train",
+        make_envs=_c172_envs,
+        observation_bounds=C172_OBSERVATION_BOUNDS,
+        shaping=c172_progress,
+    ),
+}
+
+
+def parse_agent_sim(text: str) -> tuple[AgentSim, str]:
+    """``"c172"`` or ``"c172:VARIANT"`` -> the sim and the variant to train on."""
+    name, _, variant = text.partition(":")
+    if name not in AGENT_SIMS:
+        raise ValueError(f"unknown sim {name!r}; agents learn {sorted(AGENT_SIMS)}")
+    agent_sim = AGENT_SIMS[name]
+    return agent_sim, variant or agent_sim.train_variant

@@ -1,0 +1,222 @@
+"""``skybridge agent train``: train A2C or PPO, in-process or over the bus.
+
+Writes into the run folder (default ``runs/train-<algo>-<time>``):
+
+* ``checkpoint.pt``: the whole training state, every ``--checkpoint-every`` updates, at the end
+  and on SIGTERM / Ctrl-C (always write-then-rename: a crash never leaves a torn file);
+  ``--resume`` continues from it with the same networks, optimiser, normaliser and step count;
+* ``policy.pt``: the actor and its normaliser, for ``agent fly`` / ``agent eval`` /
+  :func:`agent.load_policy`;
+* ``curves.png`` and ``history.json``: return, time in band and losses per update.
+
+Each update's figures are published on the bus as ``TrainingMetrics`` on
+``<prefix>/agent/<name>/metrics``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from agent.plots import plot_training
+from agent.policy import load_file
+from agent.sims import parse_agent_sim
+from agent.trainer import CHECKPOINT_FORMAT, Trainer, make_config
+from bridge.cli import add_bus_arguments, stop_on_signals
+from bridge.client import RemoteVectorEnv
+from bridge.protocol import DEFAULT_ROUTER_ENDPOINT, AgentKeys, TrainingMetrics, encode
+from bridge.session import LOOPBACK_ANY_PORT, open_session
+
+CHECKPOINT_NAME = "checkpoint.pt"
+POLICY_NAME = "policy.pt"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "train",
+        help="train A2C or PPO on a sim, in-process or over the bus (--remote)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--sim",
+        default="c172",
+        metavar="NAME[:VARIANT]",
+        help="sim and task variant to train on (default c172, on its 'train' task)",
+    )
+    parser.add_argument("--algo", choices=("a2c", "ppo"), default="ppo", help="default ppo")
+    parser.add_argument(
+        "--remote",
+        action="store_true",
+        help="train on bridged instances over the bus (RemoteVectorEnv) instead of in-process",
+    )
+    parser.add_argument(
+        "--steps", type=int, default=1_000_000, help="total environment steps (default 1e6)"
+    )
+    parser.add_argument("--num-envs", type=int, default=None, help="parallel envs (default 16)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of networks and envs")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=JSON",
+        help="override an algorithm setting, e.g. --set learning_rate=1e-3 (repeatable)",
+    )
+    parser.add_argument("--run-dir", type=Path, default=None, metavar="DIR", help="run folder")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help=f"continue from DIR/{CHECKPOINT_NAME} (needs --run-dir)",
+    )
+    parser.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=50,
+        metavar="UPDATES",
+        help="write a checkpoint every this many updates (default 50)",
+    )
+    parser.add_argument("--name", default="trainer", help="agent name on the bus")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_bus_arguments(parser)
+    parser.set_defaults(handler=run)
+
+
+def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+    """``["learning_rate=1e-3", "network={\\"hidden\\": [32, 32]}"]`` -> a dict of settings."""
+    overrides: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set takes KEY=JSON, got {pair!r}")
+        try:
+            overrides[key] = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"--set {key}: {text!r} is not JSON ({exc})") from None
+    return overrides
+
+
+def build(args: argparse.Namespace, stack: contextlib.ExitStack) -> tuple[Trainer, Any]:
+    """The trainer (new or resumed) and the open bus session."""
+    agent_sim, variant = parse_agent_sim(args.sim)
+    connect = args.connect or [DEFAULT_ROUTER_ENDPOINT]
+    session = open_session(connect=connect, listen=args.listen or [LOOPBACK_ANY_PORT])
+    stack.callback(session.close)
+    checkpoint = args.run_dir / CHECKPOINT_NAME
+    if args.resume:
+        if not checkpoint.is_file():
+            raise ValueError(f"--resume: no checkpoint at {checkpoint}")
+        num_envs = load_file(checkpoint, CHECKPOINT_FORMAT)["config"]["num_envs"]
+    else:
+        overrides = parse_overrides(args.set)
+        if args.num_envs is not None:
+            overrides["num_envs"] = args.num_envs
+        config = make_config(args.algo, **overrides)
+        num_envs = config.num_envs
+    if args.remote:
+        envs = RemoteVectorEnv(
+            agent_sim.name, num_envs, session=session, prefix=args.prefix, wait=True
+        )
+    else:
+        envs = agent_sim.make_envs(variant, num_envs)
+    stack.callback(envs.close)
+    if args.resume:
+        return Trainer.from_checkpoint(checkpoint, envs), session
+    return Trainer(envs, args.algo, config, args.seed, agent_sim.observation_bounds), session
+
+
+def run(args: argparse.Namespace) -> int:
+    console = Console(stderr=True)
+    if args.resume and args.run_dir is None:
+        console.print("[red]error:[/red] --resume needs --run-dir")
+        return 2
+    if args.steps < 1 or args.checkpoint_every < 1:
+        console.print("[red]error:[/red] --steps and --checkpoint-every must be >= 1")
+        return 2
+    args.run_dir = args.run_dir or Path("runs") / time.strftime(f"train-{args.algo}-%Y%m%d-%H%M%S")
+    torch.set_num_threads(1)  # small networks: threads only contend with the sims
+    with contextlib.ExitStack() as stack:
+        try:
+            trainer, session = build(args, stack)
+        except ValueError as exc:
+            console.print(f"[red]error:[/red] {exc}")
+            return 2
+        keys = AgentKeys(args.name, args.prefix)
+        token = session.liveliness().declare_token(keys.base)
+        stack.callback(token.undeclare)
+        metrics = session.declare_publisher(keys.metrics)
+        stack.callback(metrics.undeclare)
+        stop = threading.Event()
+        stack.callback(stop_on_signals(stop))
+        checkpoint = args.run_dir / CHECKPOINT_NAME
+        where = "over the bus" if args.remote else "in-process"
+        console.print(
+            f"training {trainer.algo} on {args.sim} {where}, {trainer.config.num_envs} envs, "
+            f"from step {trainer.global_step:,} to {args.steps:,}; run folder {args.run_dir}"
+        )
+        with Progress(
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[figures]}"),
+            TimeElapsedColumn(),
+            console=console,
+            disable=args.quiet,
+        ) as progress:
+            bar = progress.add_task(
+                trainer.algo, total=args.steps, completed=trainer.global_step, figures=""
+            )
+
+            def on_update(record: dict[str, Any]) -> None:
+                metrics.put(encode(metrics_message(args.name, trainer.algo, record)))
+                progress.update(bar, completed=record["global_step"], figures=describe(record))
+                if record["update"] % args.checkpoint_every == 0:
+                    trainer.save_checkpoint(checkpoint)
+
+            trainer.train(args.steps, on_update, should_stop=stop.is_set)
+        trainer.save_checkpoint(checkpoint)
+        policy = trainer.save_policy(args.run_dir / POLICY_NAME, name=f"{args.sim}-{trainer.algo}")
+        (args.run_dir / "history.json").write_text(json.dumps(trainer.history))
+        curves = plot_training(
+            trainer.history, args.run_dir / "curves.png", f"{trainer.algo} on {args.sim}"
+        )
+    if stop.is_set():
+        console.print(
+            f"stopped by a signal at step {trainer.global_step:,}; checkpoint {checkpoint} "
+            "(--resume continues)"
+        )
+    console.print(f"policy {policy}, curves {curves}, checkpoint {checkpoint}")
+    return 0
+
+
+def describe(record: dict[str, Any]) -> str:
+    if record["mean_return"] is None:
+        return f"{record['steps_per_s']:,.0f} steps/s"
+    return (
+        f"return {record['mean_return']:.1f}  in band {record['in_band_pct']:.0f}%  "
+        f"failures {record['failures']}  {record['steps_per_s']:,.0f} steps/s"
+    )
+
+
+def metrics_message(agent: str, algo: str, record: dict[str, Any]) -> TrainingMetrics:
+    return TrainingMetrics(
+        agent=agent,
+        algo=algo,
+        update=record["update"],
+        global_step=record["global_step"],
+        stamp_ns=time.time_ns(),
+        steps_per_s=record["steps_per_s"],
+        episodes=record["episodes"],
+        mean_return=record["mean_return"],
+        mean_length=record["mean_length"],
+        in_band_pct=record["in_band_pct"],
+        losses=record["losses"],
+    )

@@ -1,0 +1,175 @@
+"""The learning core: GAE, the rollouts' autoreset handling, training, checkpoints, policies."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import sim
+from agent.normalization import RunningNormalizer
+from agent.onpolicy import gae
+from agent.policy import load_policy
+from agent.sims import C172_OBSERVATION_BOUNDS, c172_progress
+from agent.trainer import Trainer, make_config
+
+SHORT = {"episode_s": 6.0}
+
+
+def short_envs(num_envs: int, **task) -> gym.vector.VectorEnv:
+    return gym.make_vec(sim.C172_ENV_ID, num_envs, vectorization_mode="sync", **{**SHORT, **task})
+
+
+def test_gae_bootstraps_truncation_but_not_termination():
+    gamma, lam = 0.9, 0.8
+    rewards = np.array([[1.0, 1.0], [2.0, 2.0]])
+    values = np.array([[0.5, 0.5], [0.25, 0.25]])
+    next_values = np.array([[0.25, 0.25], [4.0, 4.0]])  # V of what each step returned
+    terminated = np.array([[0.0, 0.0], [1.0, 0.0]])  # env 0 terminates, env 1 truncates
+    dones = np.array([[0.0, 0.0], [1.0, 1.0]])
+    advantages = gae(rewards, values, next_values, terminated, dones, gamma, lam)
+    last = np.array([2.0 - 0.25, 2.0 + gamma * 4.0 - 0.25])
+    first = 1.0 + gamma * 0.25 - 0.5 + gamma * lam * last
+    np.testing.assert_allclose(advantages, [first, last])
+
+
+def test_gae_does_not_leak_across_episodes():
+    # Step 0 ends an episode: what happens after it must not change its advantage.
+    kwargs = {
+        "values": np.zeros((2, 1)),
+        "next_values": np.zeros((2, 1)),
+        "gamma": 0.99,
+        "gae_lambda": 0.95,
+        "terminated": np.array([[0.0], [0.0]]),
+        "dones": np.array([[1.0], [0.0]]),
+    }
+    a = gae(rewards=np.array([[1.0], [0.0]]), **kwargs)
+    b = gae(rewards=np.array([[1.0], [100.0]]), **kwargs)
+    assert a[0, 0] == b[0, 0] == 1.0
+
+
+def test_rollouts_mask_the_reset_steps_of_next_step_autoreset():
+    envs = short_envs(2, episode_s=0.5)  # 5 steps an episode
+    trainer = Trainer(envs, "a2c", make_config("a2c", num_envs=2, n_steps=12), seed=0)
+    trainer.train(total_steps=24)
+    rollout, stats = trainer._collector.collect()
+    # Episodes of 5 steps: every 6th step is a reset step, masked out.
+    assert rollout.valid.sum().item() == 2 * 12 - 2 * 2
+    assert stats.lengths and set(stats.lengths) == {5}
+    envs.close()
+
+
+def test_normalizer_bounds_then_normalises_and_round_trips():
+    normalizer = RunningNormalizer((2,), bounds=[(-1.0, 1.0), (-np.inf, np.inf)])
+    out = normalizer(np.array([[5.0, 10.0], [-5.0, 20.0]]))
+    assert out.shape == (2, 2) and np.isfinite(out).all()
+    np.testing.assert_allclose(normalizer.mean, [0.0, 15.0], atol=1e-6)  # 5 and -5 clipped to ±1
+    copy = RunningNormalizer.from_tensors(normalizer.state_tensors())
+    copy.training = normalizer.training = False
+    probe = np.array([[0.3, 12.0]])
+    np.testing.assert_array_equal(copy(probe), normalizer(probe))
+    with pytest.raises(ValueError, match="low < high"):
+        RunningNormalizer((1,), bounds=[(1.0, 1.0)])
+
+
+def test_progress_shaping_rewards_closing_on_the_target_and_ignores_target_changes():
+    before = np.zeros((3, 11), dtype=np.float32)
+    after = np.zeros((3, 11), dtype=np.float32)
+    before[:, 9], after[:, 9] = 100.0, 92.0  # 8 ft closer
+    before[1, 10], after[1, 10] = -20.0, -17.0  # and 3 deg closer
+    reward = c172_progress(before, after, {"target_changed": np.array([False, False, True])})
+    np.testing.assert_allclose(reward, [8 / 40, 8 / 40 + 3 / 15, 0.0], rtol=1e-6)
+
+
+def evaluate_return(policy, seeds: list[int]) -> float:
+    envs = short_envs(len(seeds), task="hold", episode_s=10.0)
+    obs, _ = envs.reset(seed=seeds)
+    total, done = np.zeros(len(seeds)), np.zeros(len(seeds), dtype=bool)
+    while not done.all():
+        obs, reward, terminated, truncated, _ = envs.step(policy.act(obs))
+        total += np.where(done, 0.0, reward)
+        done |= terminated | truncated
+    envs.close()
+    return float(total.mean())
+
+
+@pytest.mark.parametrize("algo", ["a2c", "ppo"])
+def test_short_training_measurably_improves_the_return(tmp_path, algo):
+    torch.set_num_threads(1)
+    envs = short_envs(8, task="hold", episode_s=10.0)
+    settings = {"num_envs": 8, "n_steps": 8}
+    if algo == "ppo":
+        settings.update(n_steps=32, minibatch_size=128, epochs=4)
+    trainer = Trainer(envs, algo, make_config(algo, **settings), 3, C172_OBSERVATION_BOUNDS)
+    seeds = list(range(100, 108))
+    trainer.train(total_steps=256)  # a first update gives the normaliser its statistics
+    before = evaluate_return(load_policy(trainer.save_policy(tmp_path / "before.pt")), seeds)
+    trainer.train(total_steps=30_000)
+    after = evaluate_return(load_policy(trainer.save_policy(tmp_path / "after.pt")), seeds)
+    envs.close()
+    assert after > before + 5.0, (before, after)
+
+
+def test_checkpoints_restore_every_state_bit_for_bit_and_resume_deterministically(tmp_path):
+    envs = short_envs(2)
+    config = make_config("ppo", num_envs=2, n_steps=16, minibatch_size=16, epochs=2)
+    trainer = Trainer(envs, "ppo", config, seed=7, observation_bounds=C172_OBSERVATION_BOUNDS)
+    trainer.train(total_steps=64)
+    path = trainer.save_checkpoint(tmp_path / "checkpoint.pt")
+    restored = Trainer.from_checkpoint(path, envs)
+    assert (restored.global_step, restored.updates) == (64, 2)
+    assert restored.history == trainer.history
+    for a, b in zip(
+        trainer.model.state_dict().values(), restored.model.state_dict().values(), strict=True
+    ):
+        assert torch.equal(a, b)
+    moments = trainer.algorithm.optimizer.state_dict()["state"]
+    for key, state in restored.algorithm.optimizer.state_dict()["state"].items():
+        assert torch.equal(state["exp_avg"], moments[key]["exp_avg"])
+        assert torch.equal(state["exp_avg_sq"], moments[key]["exp_avg_sq"])
+    np.testing.assert_array_equal(restored.normalizer.mean, trainer.normalizer.mean)
+    np.testing.assert_array_equal(restored.normalizer.var, trainer.normalizer.var)
+    np.testing.assert_array_equal(restored.normalizer.low, trainer.normalizer.low)
+
+    def resume_and_train() -> list[torch.Tensor]:
+        resumed = Trainer.from_checkpoint(path, envs)
+        resumed.train(total_steps=128)
+        assert resumed.global_step == 128 and resumed.updates == 4
+        return [p.detach().clone() for p in resumed.model.parameters()]
+
+    first, second = resume_and_train(), resume_and_train()
+    assert all(torch.equal(a, b) for a, b in zip(first, second, strict=True))
+    assert not all(
+        torch.equal(a, b) for a, b in zip(first, restored.model.parameters(), strict=True)
+    )
+    envs.close()
+
+
+def test_policy_files_act_on_one_observation_or_a_batch_and_reject_other_files(tmp_path):
+    envs = short_envs(2)
+    trainer = Trainer(envs, "a2c", make_config("a2c", num_envs=2), seed=0)
+    trainer.train(total_steps=32)
+    policy = load_policy(trainer.save_policy(tmp_path / "policy.pt", name="test"))
+    obs, _ = envs.reset(seed=0)
+    batch = policy.act(obs)
+    assert batch.shape == (2, 4) and (np.abs(batch) <= 1.0).all()
+    np.testing.assert_allclose(policy.act(obs[0]), batch[0], atol=1e-6)
+    assert policy.name == "test" and policy.metadata["algo"] == "a2c"
+    (tmp_path / "junk.pt").write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="not a readable"):
+        load_policy(tmp_path / "junk.pt")
+    trainer.save_checkpoint(tmp_path / "checkpoint.pt")
+    with pytest.raises(ValueError, match="expected a skybridge-gaussian-policy"):
+        load_policy(tmp_path / "checkpoint.pt")
+    with pytest.raises(ValueError, match="no such file"):
+        load_policy(tmp_path / "missing.pt")
+    envs.close()
+
+
+def test_config_rejects_unknown_settings_and_documents_the_horizon():
+    with pytest.raises(ValueError, match="unknown ppo settings"):
+        make_config("ppo", learning_rat=1e-3)
+    with pytest.raises(ValueError, match="unknown algorithm"):
+        make_config("dqn")
+    assert make_config("a2c", gamma=0.99).horizon_s(agent_hz=10.0) == pytest.approx(10.0)
