@@ -56,14 +56,16 @@ def test_rollouts_mask_the_reset_steps_of_next_step_autoreset():
     rollout, stats = trainer._collector.collect()
     # Episodes of 5 steps: every 6th step is a reset step, masked out.
     assert rollout.valid.sum().item() == 2 * 12 - 2 * 2
-    assert stats.lengths and set(stats.lengths) == {5}
+    assert stats.lengths
+    assert set(stats.lengths) == {5}
     envs.close()
 
 
 def test_normalizer_bounds_then_normalises_and_round_trips():
     normalizer = RunningNormalizer((2,), bounds=[(-1.0, 1.0), (-np.inf, np.inf)])
     out = normalizer(np.array([[5.0, 10.0], [-5.0, 20.0]]))
-    assert out.shape == (2, 2) and np.isfinite(out).all()
+    assert out.shape == (2, 2)
+    assert np.isfinite(out).all()
     np.testing.assert_allclose(normalizer.mean, [0.0, 15.0], atol=1e-6)  # 5 and -5 clipped to ±1
     copy = RunningNormalizer.from_tensors(normalizer.state_tensors())
     copy.training = normalizer.training = False
@@ -135,7 +137,8 @@ def test_checkpoints_restore_every_state_bit_for_bit_and_resume_deterministicall
     def resume_and_train() -> list[torch.Tensor]:
         resumed = Trainer.from_checkpoint(path, envs)
         resumed.train(total_steps=128)
-        assert resumed.global_step == 128 and resumed.updates == 4
+        assert resumed.global_step == 128
+        assert resumed.updates == 4
         return [p.detach().clone() for p in resumed.model.parameters()]
 
     first, second = resume_and_train(), resume_and_train()
@@ -153,9 +156,11 @@ def test_policy_files_act_on_one_observation_or_a_batch_and_reject_other_files(t
     policy = load_policy(trainer.save_policy(tmp_path / "policy.pt", name="test"))
     obs, _ = envs.reset(seed=0)
     batch = policy.act(obs)
-    assert batch.shape == (2, 4) and (np.abs(batch) <= 1.0).all()
+    assert batch.shape == (2, 4)
+    assert (np.abs(batch) <= 1.0).all()
     np.testing.assert_allclose(policy.act(obs[0]), batch[0], atol=1e-6)
-    assert policy.name == "test" and policy.metadata["algo"] == "a2c"
+    assert policy.name == "test"
+    assert policy.metadata["algo"] == "a2c"
     (tmp_path / "junk.pt").write_bytes(b"not a torch file")
     with pytest.raises(ValueError, match="not a readable"):
         load_policy(tmp_path / "junk.pt")
