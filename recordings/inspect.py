@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import struct
-from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -249,9 +248,3 @@ def _cut_chunk_span(path: Path, offset: int) -> tuple[int, int] | None:
         return None
     start, end = struct.unpack_from("<QQ", head, 9)
     return (start, end) if start <= end else None
-
-
-def topic_counts(path: str | Path) -> Counter[str]:
-    """Messages per topic of a finished recording."""
-    found = inspect_recording(path)
-    return Counter({t.topic: t.messages for t in found.topics})

@@ -57,7 +57,15 @@ import msgspec
 import zenoh
 from mcap.writer import CompressionType, Writer
 
-from bridge.protocol import DEFAULT_PREFIX, PROTOCOL_VERSION, Event, ProtocolError, State, decode
+from bridge.protocol import (
+    DEFAULT_PREFIX,
+    PROTOCOL_VERSION,
+    Event,
+    ProtocolError,
+    State,
+    check_name,
+    decode,
+)
 from recordings import foxglove
 from recordings.channels import (
     BUS,
@@ -95,6 +103,8 @@ class RecorderConfig:
     fsync: bool = False  # also fsync at every flush (power loss, not just a killed process)
 
     def __post_init__(self) -> None:
+        for part in self.prefix.split("/"):
+            check_name("prefix part", part)
         if self.rotate_bytes is not None and self.rotate_bytes < 4096:
             raise ValueError(f"rotate_bytes must be at least 4096, got {self.rotate_bytes}")
         if self.rotate_s is not None and self.rotate_s <= 0:

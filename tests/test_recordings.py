@@ -392,4 +392,6 @@ def test_recorder_config_rejects_bad_values():
         RecorderConfig(flush_s=2.0)
     with pytest.raises(ValueError, match="key expression"):
         RecorderConfig(keys=("skybridge//x",))
+    with pytest.raises(ValueError, match="prefix part"):
+        RecorderConfig(prefix="sky*")
     assert RecorderConfig(keys=("a/**", "a/b", "c/*")).expressions == ("a/**", "c/*")
