@@ -45,14 +45,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    console = Console(stderr=args.json)
+    console, errors = Console(stderr=args.json), Console(stderr=True)
     if args.episodes < 1 or args.workers < 1:
-        console.print("[red]error:[/red] --episodes and --workers must be >= 1")
+        errors.print("[red]error:[/red] --episodes and --workers must be >= 1")
         return 2
     try:
         policy = load_policy(args.policy)  # fail fast, before any worker starts
     except ValueError as exc:
-        console.print(f"[red]error:[/red] {exc}")
+        errors.print(f"[red]error:[/red] {exc}")
         return 2
     suite = evaluate_suite(
         {policy.name: PolicySpec("file", str(args.policy)), "pid": PID_BASELINE},

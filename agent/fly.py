@@ -90,13 +90,17 @@ class Autopilot:
         except ProtocolError:
             self.rejected_targets += 1
 
-    def _apply_targets(self) -> None:
+    def _apply_targets(self) -> bool:
+        """Forward the targets put since the last step; True if any was accepted."""
+        applied = False
         while not self.targets.empty():
             target = self.targets.get()
             try:
                 self.env.set_target(target.heading_deg, target.altitude_ft)
+                applied = True
             except (ValueError, RuntimeError):
                 self.rejected_targets += 1
+        return applied
 
     def fly_lockstep(
         self,
@@ -113,11 +117,11 @@ class Autopilot:
         self.episode, self.step = self.episode + 1, 0
         started, flown = time.monotonic(), 0
         while not self.stop.is_set() and (max_steps is None or flown < max_steps):
-            self._apply_targets()
+            retargeted = self._apply_targets()
             obs, _, terminated, truncated, info = self.env.step(self.policy.act(obs))
             flown += 1
             self.step += 1
-            self._publish_status(obs, info, "autopilot")
+            self._publish_status(obs, info, "autopilot", force=retargeted)
             if on_step is not None:
                 on_step(flown, info)
             if terminated or truncated:
@@ -145,10 +149,10 @@ class Autopilot:
         )
         control = self.session.declare_publisher(keys.instance_verb(self.instance, "ctrl"))
         deadline = None if duration_s is None else time.monotonic() + duration_s
-        sent = 0
+        sent, retargeted = 0, False
         try:
             while not self.stop.is_set() and (deadline is None or time.monotonic() < deadline):
-                self._apply_targets()
+                retargeted = self._apply_targets() or retargeted
                 try:
                     state = states.get(timeout=0.2)
                 except queue.Empty:
@@ -162,7 +166,9 @@ class Autopilot:
                     "target_heading_deg": state.telemetry["target_heading_deg"],
                     "target_altitude_ft": state.telemetry["target_altitude_ft"],
                 }
-                self._publish_status(obs, info, "paused" if state.paused else "autopilot")
+                mode = "paused" if state.paused else "autopilot"
+                self._publish_status(obs, info, mode, force=retargeted)
+                retargeted = False
         finally:
             subscriber.undeclare()
             control.undeclare()

@@ -25,29 +25,34 @@ C172_OBSERVATION_BOUNDS = (
 
 
 def c172_progress(previous: np.ndarray, current: np.ndarray, infos: dict[str, Any]) -> np.ndarray:
-    """Reward progress towards the target: the step's reduction of ``|altitude error|`` per
-    :data:`C172_PROGRESS_ALTITUDE_FT` plus that of ``|heading error|`` per
-    :data:`C172_PROGRESS_HEADING_DEG`.
+    """Reward progress towards the target, up to a standard rate: the step's reduction of
+    ``|altitude error|`` per :data:`C172_PROGRESS_ALTITUDE_FT` plus that of ``|heading error|``
+    per :data:`C172_PROGRESS_HEADING_DEG`, each at most :data:`C172_PROGRESS_CAP` a step.
 
     The env's reward, ``exp(-|e| / scale)``, is flat far from the target: 1000 ft below it, a
     climb earns nothing within the 10 s the discount looks ahead, so nothing teaches the policy
     to climb after a large target step. The progress term has the same slope everywhere and
-    sums over an episode to ``(|e_start| - |e_end|) / scale``: it is bounded, and cannot be
-    farmed by oscillating. A step on which the target changed earns no progress (the errors
-    before and after refer to different targets). Training only: evaluations use the env's
-    reward and figures.
+    sums over an episode to at most ``(|e_start| - |e_end|) / scale``: it is bounded, and cannot
+    be farmed by oscillating. The cap (a 500 ft/min climb, a 3 deg/s turn) removes any gain
+    from manoeuvring harder than a standard rate, which would otherwise teach steep banks and
+    zoom climbs. Moving away from the target costs in full. A step on which the target changed
+    earns nothing (the errors before and after refer to different targets). Training only:
+    evaluations use the env's reward and figures.
     """
     altitude = (np.abs(previous[:, 9]) - np.abs(current[:, 9])) / C172_PROGRESS_ALTITUDE_FT
     heading = (np.abs(previous[:, 10]) - np.abs(current[:, 10])) / C172_PROGRESS_HEADING_DEG
+    progress = np.minimum(altitude, C172_PROGRESS_CAP) + np.minimum(heading, C172_PROGRESS_CAP)
     changed = np.asarray(infos.get("target_changed", False), dtype=bool) & np.asarray(
         infos.get("_target_changed", True), dtype=bool
     )
-    return np.where(changed, 0.0, altitude + heading)
+    return np.where(changed, 0.0, progress)
 
 
-# A climb at 8 ft/s and a standard-rate turn (3 deg/s) each earn 0.02 a step at 10 Hz.
-C172_PROGRESS_ALTITUDE_FT = 40.0
-C172_PROGRESS_HEADING_DEG = 15.0
+# A 500 ft/min climb (0.83 ft a step at 10 Hz) and a standard-rate turn (0.3 deg a step) each
+# earn the cap, 0.02 a step.
+C172_PROGRESS_ALTITUDE_FT = 0.833 / 0.02
+C172_PROGRESS_HEADING_DEG = 0.3 / 0.02
+C172_PROGRESS_CAP = 0.02
 
 
 @dataclass(frozen=True)

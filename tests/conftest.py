@@ -1,5 +1,10 @@
+import dataclasses
+
 import pytest
 
+from bridge.server import Bridge
+from bridge.session import open_session
+from bridge.sims import SIMS
 from sim.c172 import C172Env
 
 
@@ -27,3 +32,26 @@ def router_endpoint():
     session = start_router(endpoint)
     yield endpoint
     session.close()
+
+
+@pytest.fixture
+def hosted(router_endpoint):
+    """Start in-process bridges (each on its own peer session) and stop them afterwards."""
+    started = []
+
+    def host(
+        name: str, count: int, speed: float | None = None, variant: str = "hold", **task
+    ) -> Bridge:
+        spec = SIMS["c172"]
+        if task:
+            spec = dataclasses.replace(spec, make=lambda variant: C172Env(variant, **task))
+        session = open_session(connect=[router_endpoint])
+        bridge = Bridge(session, spec, variant, count, name, "skybridge", speed=speed)
+        bridge.start()
+        started.append((bridge, session))
+        return bridge
+
+    yield host
+    for bridge, session in started:
+        bridge.close()
+        session.close()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import queue
 import time
 
@@ -14,10 +13,7 @@ from gymnasium.utils.env_checker import check_env
 import sim
 from bridge.client import BridgeError, BridgeRejected, RemoteEnv, RemoteVectorEnv
 from bridge.protocol import Control, Diagnostics, Event, Keys, State, decode, encode
-from bridge.server import Bridge
 from bridge.session import open_session
-from bridge.sims import SIMS
-from sim.c172 import C172Env
 from tests.bus import wait_until
 
 SHORT_EPISODES_S = 3.0
@@ -29,27 +25,6 @@ def matched_publisher(session, key: str):
     publisher = session.declare_publisher(key)
     assert wait_until(lambda: publisher.matching_status.matching)
     return publisher
-
-
-@pytest.fixture
-def hosted(router_endpoint):
-    """Start in-process bridges (each on its own peer session) and stop them afterwards."""
-    started = []
-
-    def host(name: str, count: int, speed: float | None = None, **task) -> Bridge:
-        spec = SIMS["c172"]
-        if task:
-            spec = dataclasses.replace(spec, make=lambda variant: C172Env(variant, **task))
-        session = open_session(connect=[router_endpoint])
-        bridge = Bridge(session, spec, "hold", count, name, "skybridge", speed=speed)
-        bridge.start()
-        started.append((bridge, session))
-        return bridge
-
-    yield host
-    for bridge, session in started:
-        bridge.close()
-        session.close()
 
 
 def test_lockstep_over_the_bus_is_bit_identical_to_the_local_vector_env(router_endpoint, hosted):

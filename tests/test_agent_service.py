@@ -1,0 +1,254 @@
+"""The agent service end to end over real Zenoh sessions: fly, train (local, remote, SIGTERM
+and resume) and eval."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import queue
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+from agent.fly import Autopilot
+from agent.policy import load_file, load_policy
+from agent.trainer import CHECKPOINT_FORMAT
+from bridge.client import RemoteEnv
+from bridge.protocol import AgentKeys, AgentStatus, AgentTarget, TrainingMetrics, decode, encode
+from bridge.session import open_session
+from sim.tasks import wrap_degrees
+from tests.bus import wait_until
+
+SHIPPED_POLICY = Path(__file__).parents[1] / "agent" / "policies" / "c172.pt"
+
+
+def skybridge(*args: str) -> list[str]:
+    return [sys.executable, "-m", "sim.cli", *args]
+
+
+def test_fly_turns_to_a_target_put_on_the_agent_key(router_endpoint, hosted):
+    hosted("fly", 1, variant="hold-trimmed")
+    with contextlib.ExitStack() as stack:
+        session = open_session(connect=[router_endpoint])
+        stack.callback(session.close)
+        autopilot = Autopilot(session, load_policy(SHIPPED_POLICY), "fly", name="ap-test")
+        statuses: queue.SimpleQueue[AgentStatus] = queue.SimpleQueue()
+        status_sub = session.declare_subscriber(
+            autopilot.keys.status,
+            lambda s: statuses.put(decode(s.payload.to_bytes(), AgentStatus)),
+        )
+        stack.callback(status_sub.undeclare)
+        stack.callback(autopilot.stop.set)
+        flying = threading.Thread(target=autopilot.fly_lockstep, args=(None, 0, 0.0))
+        flying.start()
+        stack.callback(flying.join, 10.0)
+        probe = RemoteEnv("c172", "fly", connect=[router_endpoint])
+        stack.callback(probe.close)
+        target = session.declare_publisher(AgentKeys("ap-test").target)
+        stack.callback(target.undeclare)
+        assert wait_until(lambda: target.matching_status.matching)
+        assert wait_until(lambda: autopilot.step > 20)
+        target.put(encode(AgentTarget(heading_deg=224.0, altitude_ft=6100.0)))
+
+        def on_new_heading() -> bool:
+            record = probe.telemetry(["heading_true_deg", "target_heading_deg"])
+            return record["target_heading_deg"] == 224.0 and (
+                abs(wrap_degrees(record["heading_true_deg"] - 224.0)) < 10.0
+            )
+
+        assert wait_until(on_new_heading, timeout=60.0, interval=0.05)
+        target.put(b'{"heading_deg": 999}')  # out of range: dropped and counted
+        assert wait_until(lambda: autopilot.rejected_targets == 1)
+        autopilot.stop.set()
+        flying.join(timeout=10.0)
+        autopilot.close()  # publishes a last status, "stopped"
+        seen: list[AgentStatus] = []
+        assert wait_until(
+            lambda: (seen.extend(drain(statuses)) or seen) and seen[-1].mode == "stopped"
+        )
+        retargeted = [s for s in seen if s.target_heading_deg == 224.0]
+        assert retargeted  # published as soon as the target was applied
+        assert all(s.target_altitude_ft == 6100.0 for s in retargeted)
+        assert {s.mode for s in seen} == {"autopilot", "stopped"}
+
+
+def drain(items: queue.SimpleQueue) -> list:
+    drained = []
+    while not items.empty():
+        drained.append(items.get())
+    return drained
+
+
+TRAIN_FAST = [
+    "--num-envs",
+    "2",
+    "--set",
+    "n_steps=16",
+    "--set",
+    "minibatch_size=16",
+    "--set",
+    "epochs=1",
+    "--sim",
+    "c172:hold",
+]
+
+
+def test_train_checkpoints_on_sigterm_and_resumes_the_step_count(tmp_path, router_endpoint):
+    run_dir = tmp_path / "run"
+    command = skybridge(
+        "agent",
+        "train",
+        "--steps",
+        "10000000",
+        "--run-dir",
+        str(run_dir),
+        "--checkpoint-every",
+        "2",
+        "--quiet",
+        "--connect",
+        router_endpoint,
+        *TRAIN_FAST,
+    )
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    checkpoint = run_dir / "checkpoint.pt"
+    assert wait_until(checkpoint.is_file, timeout=60.0)
+    process.send_signal(signal.SIGTERM)
+    output, _ = process.communicate(timeout=60.0)
+    assert process.returncode == 0, output
+    assert "stopped by a signal" in output
+    stopped = load_file(checkpoint, CHECKPOINT_FORMAT)
+    assert stopped["global_step"] > 0
+    assert stopped["global_step"] == stopped["updates"] * 32
+    assert (run_dir / "policy.pt").is_file()
+    assert (run_dir / "curves.png").stat().st_size > 1000
+    budget = stopped["global_step"] + 64
+    resumed = subprocess.run(
+        skybridge(
+            "agent",
+            "train",
+            "--resume",
+            "--steps",
+            str(budget),
+            "--run-dir",
+            str(run_dir),
+            "--quiet",
+            "--connect",
+            router_endpoint,
+            "--sim",
+            "c172:hold",
+        ),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"from step {stopped['global_step']:,}" in resumed.stderr
+    final = load_file(checkpoint, CHECKPOINT_FORMAT)
+    assert final["global_step"] == budget
+    assert final["history"][: len(stopped["history"])] == stopped["history"]
+
+
+def test_train_over_the_bus_publishes_metrics(tmp_path, router_endpoint, hosted):
+    hosted("trainee", 2, episode_s=2.0)
+    session = open_session(connect=[router_endpoint])
+    metrics: queue.SimpleQueue[TrainingMetrics] = queue.SimpleQueue()
+    subscriber = session.declare_subscriber(
+        AgentKeys("remote-trainer").metrics,
+        lambda s: metrics.put(decode(s.payload.to_bytes(), TrainingMetrics)),
+    )
+    result = subprocess.run(
+        skybridge(
+            "agent",
+            "train",
+            "--remote",
+            "--steps",
+            "160",
+            "--run-dir",
+            str(tmp_path),
+            "--name",
+            "remote-trainer",
+            "--quiet",
+            "--connect",
+            router_endpoint,
+            *TRAIN_FAST,
+        ),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "over the bus" in result.stderr
+    received = drain(metrics)
+    assert [m.global_step for m in received] == [32, 64, 96, 128, 160]
+    assert all(m.algo == "ppo" and m.agent == "remote-trainer" for m in received)
+    assert any(m.episodes > 0 for m in received)  # 2 s episodes end within the run
+    subscriber.undeclare()
+    session.close()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["train", "--resume"], "--resume needs --run-dir"),
+        (["train", "--set", "learning_rat=1"], "unknown ppo settings"),
+        (["train", "--set", "oops"], "KEY=JSON"),
+        (["train", "--sim", "zeppelin"], "unknown sim"),
+        (["eval", "--policy", "missing.pt"], "no such file"),
+        (["fly", "--policy", "missing.pt"], "no such file"),
+    ],
+)
+def test_agent_commands_reject_bad_input_with_a_clear_error(tmp_path, args, message):
+    result = subprocess.run(
+        skybridge("agent", *args), capture_output=True, text=True, timeout=60, cwd=tmp_path
+    )
+    assert result.returncode == 2
+    assert message in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_eval_json_has_every_figure_for_policy_and_baseline():
+    result = subprocess.run(
+        skybridge(
+            "agent",
+            "eval",
+            "--policy",
+            str(SHIPPED_POLICY),
+            "--episodes",
+            "2",
+            "--scenarios",
+            "S1",
+            "--workers",
+            "1",
+            "--json",
+        ),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report["seeds"] == [0, 1]
+    policies = report["scenarios"]["S1"]["policies"]
+    assert set(policies) == {load_policy(SHIPPED_POLICY).name, "pid"}
+    figures = {
+        "crashes",
+        "in_band_pct",
+        "heading_5deg_pct",
+        "altitude_rms_ft",
+        "heading_rms_deg",
+        "settled_pct",
+        "settle_median_s",
+        "settle_p90_s",
+        "altitude_overshoot_ft",
+        "heading_overshoot_deg",
+        "max_bank_max_deg",
+        "smoothness",
+    }
+    for result_of_policy in policies.values():
+        assert figures <= set(result_of_policy["figures"])
+        assert len(result_of_policy["episodes"]) == 2
+    assert "S1 no crashes" in report["acceptance"]
