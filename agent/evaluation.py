@@ -557,23 +557,20 @@ _COLUMNS: tuple[tuple[str, str, str], ...] = (
 
 
 def render_table(result: SuiteResult) -> Table:
-    """One table: a row per scenario and policy (policies side by side), a column per figure."""
+    """One table: a row per figure, a column per scenario and policy (policies side by side
+    within each scenario), narrow enough for an 80-column terminal."""
     seeds = result.seeds
     table = Table(title=f"{len(seeds)} episodes per scenario, seeds {seeds[0]}..{seeds[-1]}")
-    table.add_column("scenario")
-    table.add_column("policy")
-    for header, _, _ in _COLUMNS:
-        table.add_column(header, justify="right")
-    for scenario in result.scenarios:
-        rows = result.results[scenario.name]
-        for i, (name, scenario_result) in enumerate(rows.items()):
-            figures = scenario_result.figures
-            table.add_row(
-                scenario.name if i == 0 else "",
-                name,
-                *(_format(getattr(figures, key), fmt) for _, key, fmt in _COLUMNS),
-                end_section=i == len(rows) - 1,
-            )
+    table.add_column("figure")
+    columns = [
+        (scenario.name, name, scenario_result.figures)
+        for scenario in result.scenarios
+        for name, scenario_result in result.results[scenario.name].items()
+    ]
+    for scenario, name, _ in columns:
+        table.add_column(f"{scenario}\n{name}", justify="right")
+    for header, key, fmt in _COLUMNS:
+        table.add_row(header, *(_format(getattr(figures, key), fmt) for _, _, figures in columns))
     return table
 
 

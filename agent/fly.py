@@ -43,9 +43,12 @@ from bridge.protocol import (
     encode,
 )
 from bridge.session import LOOPBACK_ANY_PORT, open_session
+from recordings.recorder import add_record_argument, recording
 from sim.c172 import observation_from_telemetry
 
 STATUS_HZ = 5.0
+# (obs, action, reward, terminated, truncated, info) of one step: FlightLog.record fits.
+StepCallback = Callable[[np.ndarray, np.ndarray, float, bool, bool, dict[str, Any]], None]
 
 
 class Autopilot:
@@ -107,25 +110,29 @@ class Autopilot:
         max_steps: int | None,
         seed: int | None = None,
         pace: float = 1.0,
-        on_step: Callable[[int, dict[str, Any]], None] | None = None,
+        on_step: StepCallback | None = None,
+        options: dict[str, Any] | None = None,
     ) -> int:
-        """Fly ``max_steps`` steps (``None``: until :attr:`stop`), resetting the aircraft at
-        the start and after every episode. ``pace`` is the multiple of real time (0: flat out).
-        Returns the steps flown."""
+        """Fly ``max_steps`` steps (``None``: until :attr:`stop`), resetting the aircraft (with
+        the sim's reset ``options``) at the start and after every episode. ``pace`` is the
+        multiple of real time (0: flat out); ``on_step`` sees every step. Returns the steps
+        flown."""
         period = 0.0 if pace == 0 else 1.0 / (self.env.bridge_info.agent_hz * pace)
-        obs, info = self.env.reset(seed=seed)
+        obs, info = self.env.reset(seed=seed, options=options)
         self.episode, self.step = self.episode + 1, 0
         started, flown = time.monotonic(), 0
         while not self.stop.is_set() and (max_steps is None or flown < max_steps):
             retargeted = self._apply_targets()
-            obs, _, terminated, truncated, info = self.env.step(self.policy.act(obs))
+            action = self.policy.act(obs)
+            obs, reward, terminated, truncated, info = self.env.step(action)
             flown += 1
             self.step += 1
             self._publish_status(obs, info, "autopilot", force=retargeted)
             if on_step is not None:
-                on_step(flown, info)
+                on_step(obs, action, reward, terminated, truncated, info)
             if terminated or truncated:
-                obs, info = self.env.reset(seed=None if seed is None else seed + self.episode)
+                next_seed = None if seed is None else seed + self.episode
+                obs, info = self.env.reset(seed=next_seed, options=options)
                 self.episode, self.step = self.episode + 1, 0
             delay = started + flown * period - time.monotonic()
             if delay > 0:
@@ -229,6 +236,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=1.0,
         help="lockstep: multiple of real time to step at, 0 = as fast as possible (default 1)",
     )
+    add_record_argument(parser)
     add_bus_arguments(parser)
     parser.set_defaults(handler=run)
 
@@ -249,6 +257,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     with contextlib.ExitStack() as stack:
         stack.callback(session.close)
+        stack.enter_context(recording(session, args.record))
         try:
             autopilot = Autopilot(
                 session, policy, args.bridge, args.instance, args.name, args.prefix

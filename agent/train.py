@@ -35,6 +35,7 @@ from bridge.cli import add_bus_arguments, stop_on_signals
 from bridge.client import RemoteVectorEnv
 from bridge.protocol import DEFAULT_ROUTER_ENDPOINT, AgentKeys, TrainingMetrics, encode
 from bridge.session import LOOPBACK_ANY_PORT, open_session
+from recordings.recorder import add_record_argument, recording
 
 CHECKPOINT_NAME = "checkpoint.pt"
 POLICY_NAME = "policy.pt"
@@ -86,6 +87,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--name", default="trainer", help="agent name on the bus")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_record_argument(parser)
     add_bus_arguments(parser)
     parser.set_defaults(handler=run)
 
@@ -149,6 +151,7 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as exc:
             console.print(f"[red]error:[/red] {exc}")
             return 2
+        stack.enter_context(recording(session, args.record))
         keys = AgentKeys(args.name, args.prefix)
         token = session.liveliness().declare_token(keys.base)
         stack.callback(token.undeclare)

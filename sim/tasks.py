@@ -227,17 +227,18 @@ class C172Task:
         return max(1, round(self.episode_s * self.agent_hz))
 
 
+# The seed task's start: random offsets of +-300 ft and +-45 deg, with some speed and attitude.
+_SEED_TASK_START = InitialConditions(
+    altitude_jitter_ft=300.0,
+    heading_jitter_deg=45.0,
+    airspeed_jitter_kts=10.0,
+    roll_jitter_deg=5.0,
+    pitch_jitter_deg=2.0,
+)
+
 TASKS: dict[str, C172Task] = {
     # The seed paper's task: hold 164 deg / 6000 ft, from random offsets, calm air.
-    "hold": C172Task(
-        initial=InitialConditions(
-            altitude_jitter_ft=300.0,
-            heading_jitter_deg=45.0,
-            airspeed_jitter_kts=10.0,
-            roll_jitter_deg=5.0,
-            pitch_jitter_deg=2.0,
-        )
-    ),
+    "hold": C172Task(initial=_SEED_TASK_START),
     # The same target from a clean, trimmed start on target.
     "hold-trimmed": C172Task(initial=InitialConditions(pitch_deg=0.0, trim=True), episode_s=180.0),
     # Eight commanded changes in ten minutes, calm air.
@@ -252,6 +253,17 @@ TASKS: dict[str, C172Task] = {
         target_steps=TargetSteps(count=8),
         weather=Weather(wind_speed_kts=15.0, turbulence="moderate"),
         episode_s=600.0,
+    ),
+    # The seed task in one-minute episodes: more starts per step of experience, for learning.
+    "hold-short": C172Task(initial=_SEED_TASK_START, episode_s=60.0),
+    # For learning the steps: two-minute episodes, a capture from the seed task's offsets and
+    # two target steps, with tighter attitude limits (60 deg bank, 30 deg pitch) so that a
+    # policy learns to turn and climb without nearing the 90 / 45 deg limits of evaluation.
+    "train": C172Task(
+        initial=InitialConditions(altitude_jitter_ft=300.0, heading_jitter_deg=45.0),
+        target_steps=TargetSteps(count=2),
+        limits=Limits(max_roll_deg=60.0, max_pitch_deg=30.0),
+        episode_s=120.0,
     ),
 }
 

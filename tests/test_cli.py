@@ -5,6 +5,7 @@ from pathlib import Path
 
 import pytest
 
+from recordings.reader import iter_messages, open_recording
 from tests.bus import free_endpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,57 +25,48 @@ def test_help_lists_the_commands():
         assert command in result.stdout
 
 
-def test_demo_flies_through_the_bus_reports_and_plots(tmp_path):
+def test_demo_flies_the_mission_through_the_bus_records_and_plots(tmp_path):
     router = free_endpoint()
     result = run(
-        "demo",
-        "--duration",
-        "30",
-        "--seed",
-        "4",
-        "--out",
-        str(tmp_path),
-        "--json",
-        "--router",
-        router,
-    )
+        "demo", "--duration", "140", "--episodes", "0", "--out", str(tmp_path), "--json",
+        "--router", router,
+    )  # fmt: skip
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout)
     assert summary["route"] == f"through the bus (embedded router {router})"
     assert summary["outcome"] == "time_limit"
-    assert summary["duration_s"] == pytest.approx(30.0)
+    assert summary["duration_s"] == pytest.approx(140.0)
     plot = Path(summary["plot"])
     assert plot == tmp_path / "flight.png"
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert json.loads((tmp_path / "summary.json").read_text())["return"] == summary["return"]
-
-    local = run(
-        "demo",
-        "--duration",
-        "30",
-        "--seed",
-        "4",
-        "--out",
-        str(tmp_path / "local"),
-        "--json",
-        "--local",
-    )
-    in_process = json.loads(local.stdout)
-    assert in_process["route"] == "in-process"
-    for key in ("return", "altitude_rms_ft", "heading_rms_deg", "in_band_pct"):
-        assert in_process[key] == summary[key]  # the bus changes nothing, to the last bit
+    # The mission's targets went agent key -> autopilot -> bridge, whose events were recorded.
+    with open_recording(tmp_path / "flight.mcap") as reader:
+        events = [
+            json.loads(message.data)
+            for _, _, message in iter_messages(reader, ["skybridge/c172/embedded/0/event"])
+        ]
+    changes = [event["detail"] for event in events if event["kind"] == "target_change"]
+    assert changes == [
+        "heading_deg=220 altitude_ft=6000",
+        "heading_deg=220 altitude_ft=6400",
+        "heading_deg=140 altitude_ft=6100",
+    ]
 
 
-def test_demo_prints_a_table_and_writes_under_runs_by_default(tmp_path):
-    result = run("demo", "--duration", "5", "--router", free_endpoint(), cwd=tmp_path)
+def test_demo_prints_the_eval_table_and_writes_under_runs_by_default(tmp_path):
+    result = run("demo", "--duration", "5", "--episodes", "1", "--router", free_endpoint(),
+                 cwd=tmp_path)  # fmt: skip
     assert result.returncode == 0, result.stderr
     assert "in_band_pct" in result.stdout
+    for figure in ("crashes", "alt RMS ft", "mean |Δu|"):
+        assert figure in result.stdout
     assert list(tmp_path.glob("runs/demo-*/flight.png"))
 
 
 @pytest.mark.parametrize(
     ("args", "message"),
-    [(["--duration", "-5"], "episode_s"), (["--task", "barrel-roll"], "invalid choice")],
+    [(["--duration", "-5"], "--duration must be > 0"), (["--policy", "nope.pt"], "no such file")],
 )
 def test_demo_rejects_bad_input_clearly(tmp_path, args, message):
     result = run("demo", "--out", str(tmp_path), *args)

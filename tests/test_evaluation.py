@@ -167,8 +167,8 @@ def test_json_has_every_figure_for_every_scenario_and_policy():
             assert [e["seed"] for e in result["episodes"]] == [0, 1]
             assert all("outcome" in e and "responses" in e for e in result["episodes"])
     table = render_table(suite)
-    assert table.row_count == 4
-    assert len(table.columns) == 2 + len(figure_names) - 3  # all but episodes, responses, mean
+    assert table.row_count == len(figure_names) - 3  # all but episodes, responses, mean
+    assert len(table.columns) == 1 + 4  # the figure, then 2 scenarios x 2 policies
     checks = acceptance(suite, "linear")
     assert set(checks) == {
         "S1 no crashes", "S1 smoothness",

@@ -85,7 +85,7 @@ def test_kill_9_loses_at_most_the_last_second_and_sigterm_finishes_the_file(
 def test_the_quickstart_demo_records_its_flight_and_says_where(tmp_path):
     skybridge = Path(sys.executable).with_name("skybridge")
     result = subprocess.run(
-        [str(skybridge), "demo", "--duration", "5", "--router", free_endpoint()],
+        [str(skybridge), "demo", "--duration", "5", "--episodes", "0", "--router", free_endpoint()],
         cwd=tmp_path,
         capture_output=True,
         text=True,
@@ -105,6 +105,6 @@ def test_the_quickstart_demo_records_its_flight_and_says_where(tmp_path):
     found = inspect_recording(mcap)
     counts = {t.topic: t.messages for t in found.topics}
     assert counts["skybridge/c172/embedded/0/state"] == 51  # the reset and 50 steps
-    # one fix per simulated 0.1 s at most, and at most 2000 per second of wall clock
+    # one fix per simulated 0.1 s at most, and at most 500 per second of wall clock
     assert 10 <= counts["foxglove/c172/embedded/0/location"] <= 51
     assert [(e.seed, e.steps, e.outcome) for e in found.episodes] == [("0", 50, "time_limit")]

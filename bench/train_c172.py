@@ -1,0 +1,295 @@
+"""Our A2C and PPO against Stable-Baselines3's, on the same C172 env and step budget.
+
+Every run trains on the same 16 envs of ``c172:hold-short`` (the seed task, one-minute
+episodes) for at most ``--budget`` steps. Every ``--check-every`` steps the clock stops and
+the deterministic policy flies the criterion: 20 seeded S1 episodes (seeds 0..19, the full
+5-minute seed task) with 0 crashes and >= 95 % of the time in band (+-10 ft and +-15 deg). The
+wall time to the criterion counts training only. At the end, each final policy flies S1-S3.
+
+* ``ours-a2c``, ``ours-ppo``: :mod:`agent` with its defaults (``make_config``), the C172 input
+  bounds and progress shaping of :mod:`agent.sims`.
+* ``sb3-a2c``, ``sb3-ppo``: ``stable_baselines3.A2C`` / ``PPO("MlpPolicy", env)`` with default
+  settings on a ``DummyVecEnv`` of the same 16 envs.
+* ``ours-ppo-bus``: our PPO over the bus: ``RemoteVectorEnv`` over two ``skybridge bridge``
+  processes of 8 aircraft each (both cores step), through an embedded router. Its steps/s is
+  compared with ``ours-ppo``'s, both measured over training only.
+
+    python bench/train_c172.py [--budget 600000] [--check-every 50000] [--final-episodes 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from rich.console import Console
+from rich.table import Table
+
+import sim
+from agent.evaluation import SCENARIOS, PolicySpec, evaluate, evaluate_suite, render_table
+from agent.policy import load_policy
+from agent.sims import AGENT_SIMS
+from agent.trainer import Trainer, make_config
+from bridge.client import RemoteVectorEnv
+from bridge.session import open_session
+
+TASK = "hold-short"
+NUM_ENVS = 16
+CRITERION_SEEDS = list(range(20))
+CRITERION_IN_BAND_PCT = 95.0
+
+
+class SB3Policy:
+    """A Stable-Baselines3 model behind the ``act(obs, deterministic)`` interface."""
+
+    batched = True
+
+    def __init__(self, path: str) -> None:
+        from stable_baselines3 import A2C, PPO
+
+        algo = A2C if Path(path).name.startswith("sb3-a2c") else PPO
+        self.model = algo.load(path, device="cpu")
+
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        action, _ = self.model.predict(obs, deterministic=deterministic)
+        return np.clip(action, -1.0, 1.0)
+
+
+def load_any(path: str):
+    """Policy loader for the evaluation workers: our policy files, or SB3 zips."""
+    torch.set_num_threads(1)
+    return SB3Policy(path) if path.endswith(".zip") else load_policy(path)
+
+
+@dataclass
+class Run:
+    name: str
+    folder: Path
+    train_s: float = 0.0
+    steps: int = 0
+    criterion_s: float | None = None
+    criterion_steps: int | None = None
+    checks: list[tuple[int, int, float]] = field(default_factory=list)  # steps, crashes, band
+
+    @property
+    def steps_per_s(self) -> float:
+        return self.steps / self.train_s if self.train_s else 0.0
+
+
+class Clock:
+    """Training wall time, with the criterion checks left out."""
+
+    def __init__(self) -> None:
+        self.start, self.paused = time.perf_counter(), 0.0
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.start - self.paused
+
+    @contextlib.contextmanager
+    def pause(self):
+        t = time.perf_counter()
+        yield
+        self.paused += time.perf_counter() - t
+
+
+def check(run: Run, clock: Clock, steps: int, save: Callable[[Path], Path]) -> bool:
+    """Fly the criterion with the current policy; True once it is met."""
+    with clock.pause():
+        path = save(run.folder / f"{run.name}-{steps}")
+        figures = evaluate(
+            PolicySpec("file", str(path)), SCENARIOS["S1"], CRITERION_SEEDS, loader=load_any
+        ).figures
+    run.checks.append((steps, figures.crashes, figures.in_band_pct))
+    met = figures.crashes == 0 and figures.in_band_pct >= CRITERION_IN_BAND_PCT
+    if met and run.criterion_s is None:
+        run.criterion_s, run.criterion_steps = clock.elapsed(), steps
+    print(
+        f"  {run.name} {steps:>8,} steps {clock.elapsed():6.1f} s: {figures.crashes} crashes, "
+        f"{figures.in_band_pct:5.1f} % in band{'  <- criterion' if met else ''}",
+        flush=True,
+    )
+    return met
+
+
+def local_envs() -> gym.vector.VectorEnv:
+    return gym.make_vec(sim.C172_ENV_ID, NUM_ENVS, vectorization_mode="sync", task=TASK)
+
+
+def train_ours(run: Run, algo: str, envs: gym.vector.VectorEnv, args: argparse.Namespace) -> Path:
+    agent_sim = AGENT_SIMS["c172"]
+    trainer = Trainer(
+        envs,
+        algo,
+        make_config(algo, num_envs=NUM_ENVS),
+        seed=args.seed,
+        observation_bounds=agent_sim.observation_bounds,
+        shaping=agent_sim.shaping,
+    )
+    clock, next_check = Clock(), args.check_every
+    done = False
+
+    def on_update(record: dict[str, Any]) -> None:
+        nonlocal next_check, done
+        if record["global_step"] >= next_check:
+            next_check += args.check_every
+            done = check(
+                run,
+                clock,
+                record["global_step"],
+                lambda p: trainer.save_policy(p.with_suffix(".pt")),
+            )
+
+    trainer.train(args.budget, on_update, should_stop=lambda: done)
+    run.train_s, run.steps = clock.elapsed(), trainer.global_step
+    return trainer.save_policy(run.folder / f"{run.name}-final.pt")
+
+
+def train_sb3(run: Run, algo: str, args: argparse.Namespace) -> Path:
+    from stable_baselines3 import A2C, PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.env_util import make_vec_env
+
+    envs = make_vec_env(sim.C172_ENV_ID, n_envs=NUM_ENVS, seed=args.seed, env_kwargs={"task": TASK})
+    model = (A2C if algo == "a2c" else PPO)("MlpPolicy", envs, seed=args.seed, device="cpu")
+    clock = Clock()
+
+    class Criterion(BaseCallback):
+        next_check = args.check_every
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps < self.next_check:
+                return True
+            self.next_check += args.check_every
+
+            def save(path: Path) -> Path:
+                model.save(path.with_suffix(".zip"))
+                return path.with_suffix(".zip")
+
+            return not check(run, clock, self.num_timesteps, save)
+
+    model.learn(args.budget, callback=Criterion())
+    run.train_s, run.steps = clock.elapsed(), model.num_timesteps
+    envs.close()
+    model.save(run.folder / f"{run.name}-final.zip")
+    return run.folder / f"{run.name}-final.zip"
+
+
+@contextlib.contextmanager
+def two_bridges():
+    """An embedded router and two bridge processes of NUM_ENVS / 2 aircraft each."""
+    with contextlib.ExitStack() as stack:
+        port = 17447 + (int(time.time()) % 1000)
+        endpoint = f"tcp/127.0.0.1:{port}"
+        router = open_session("router", connect=[], listen=[endpoint])
+        stack.callback(router.close)
+        processes = [
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "sim.cli",
+                    "bridge",
+                    "--sim",
+                    f"c172:{TASK}",
+                    "--count",
+                    str(NUM_ENVS // 2),
+                    "--name",
+                    f"bench-{k}",
+                    "--connect",
+                    endpoint,
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+            for k in range(2)
+        ]
+        for process in processes:
+            stack.callback(process.wait, 10)
+            stack.callback(process.terminate)
+        envs = RemoteVectorEnv("c172", NUM_ENVS, connect=[endpoint], discover_timeout=30.0)
+        stack.callback(envs.close)
+        yield envs
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--budget", type=int, default=600_000, help="steps per run")
+    parser.add_argument("--check-every", type=int, default=50_000)
+    parser.add_argument("--final-episodes", type=int, default=10, help="per scenario")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--runs", nargs="+", default=["ours-a2c", "ours-ppo", "ours-ppo-bus", "sb3-a2c", "sb3-ppo"]
+    )
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    folder = Path(tempfile.mkdtemp(prefix="train-c172-"))
+    runs, finals = [], {}
+    for name in args.runs:
+        run = Run(name, folder)
+        print(f"{name}: training (budget {args.budget:,} steps)", flush=True)
+        if name == "ours-ppo-bus":
+            with two_bridges() as envs:
+                finals[name] = train_ours(run, "ppo", envs, args)
+        elif name.startswith("ours-"):
+            envs = local_envs()
+            finals[name] = train_ours(run, name.removeprefix("ours-"), envs, args)
+            envs.close()
+        else:
+            finals[name] = train_sb3(run, name.removeprefix("sb3-"), args)
+        runs.append(run)
+    console = Console(width=200)
+    table = Table(
+        title=f"criterion: 0 crashes and >= {CRITERION_IN_BAND_PCT:.0f} % in band over "
+        f"S1 seeds 0..19; {NUM_ENVS} envs of c172:{TASK}; 2 cores"
+    )
+    for column in (
+        "run",
+        "criterion wall s",
+        "criterion steps",
+        "steps trained",
+        "steps/s",
+        "last check",
+    ):
+        table.add_column(column, justify="right")
+    for run in runs:
+        last = run.checks[-1] if run.checks else None
+        table.add_row(
+            run.name,
+            "not met" if run.criterion_s is None else f"{run.criterion_s:.0f}",
+            "-" if run.criterion_steps is None else f"{run.criterion_steps:,}",
+            f"{run.steps:,}",
+            f"{run.steps_per_s:,.0f}",
+            "-" if last is None else f"{last[1]} crashes, {last[2]:.1f} % in band",
+        )
+    console.print(table)
+    rates = {run.name: run.steps_per_s for run in runs}
+    if "ours-ppo" in rates and "ours-ppo-bus" in rates:
+        console.print(
+            f"PPO over the bus / in-process: {rates['ours-ppo-bus']:,.0f} / "
+            f"{rates['ours-ppo']:,.0f} steps/s = "
+            f"{rates['ours-ppo-bus'] / rates['ours-ppo']:.2f}x"
+        )
+    suite = evaluate_suite(
+        {name: PolicySpec("file", str(path)) for name, path in finals.items()},
+        episodes=args.final_episodes,
+        loader=load_any,
+        progress=True,
+    )
+    console.print(render_table(suite))
+
+
+if __name__ == "__main__":
+    main()
