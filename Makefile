@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint format bench clean
+.PHONY: demo test lint format bench policy clean
 
 demo: $(STAMP)
 	$(BIN)/skybridge demo
@@ -25,6 +25,18 @@ bench: $(STAMP)
 	$(BIN)/python bench/baseline.py
 	$(BIN)/python bench/bridge_throughput.py
 	$(BIN)/python bench/recorder.py
+	$(BIN)/python bench/train_c172.py
+
+# The shipped policy: PPO on the seed task in one-minute episodes, then on target steps.
+POLICY_RUN ?= runs/policy-c172
+POLICY_OUT ?= agent/policies/c172.pt
+POLICY_STAGE1_STEPS ?= 400000
+POLICY_STEPS ?= 2000000
+policy: $(STAMP)
+	$(BIN)/skybridge agent train --sim c172:hold-short --algo ppo --seed 0 --quiet \
+		--steps $(POLICY_STAGE1_STEPS) --run-dir $(POLICY_RUN)
+	$(BIN)/skybridge agent train --sim c172:train --resume --quiet \
+		--steps $(POLICY_STEPS) --run-dir $(POLICY_RUN) --export $(POLICY_OUT)
 
 # The CPU build of PyTorch goes in first, pinned: an unpinned torch would pull a CUDA build.
 $(STAMP): pyproject.toml

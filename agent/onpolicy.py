@@ -54,8 +54,8 @@ class OnPolicyConfig:
     ent_coef: float = 0.0
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
-    temporal_smoothness: float = 0.0
-    spatial_smoothness: float = 0.0
+    temporal_smoothness: float = 0.03
+    spatial_smoothness: float = 0.03
     spatial_noise: float = 0.05
     network: NetworkConfig = field(default_factory=NetworkConfig)
 

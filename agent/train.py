@@ -85,6 +85,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="UPDATES",
         help="write a checkpoint every this many updates (default 50)",
     )
+    parser.add_argument(
+        "--export",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help=f"also write the final policy here (as DIR/{POLICY_NAME}), e.g. "
+        "agent/policies/c172.pt",
+    )
     parser.add_argument("--name", default="trainer", help="agent name on the bus")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     add_record_argument(parser)
@@ -186,7 +194,10 @@ def run(args: argparse.Namespace) -> int:
 
             trainer.train(args.steps, on_update, should_stop=stop.is_set)
         trainer.save_checkpoint(checkpoint)
-        policy = trainer.save_policy(args.run_dir / POLICY_NAME, name=f"{args.sim}-{trainer.algo}")
+        name = f"{args.sim}-{trainer.algo}"
+        policy = trainer.save_policy(args.run_dir / POLICY_NAME, name=name)
+        if args.export is not None:
+            trainer.save_policy(args.export, name=name)
         (args.run_dir / "history.json").write_text(json.dumps(trainer.history))
         curves = plot_training(
             trainer.history, args.run_dir / "curves.png", f"{trainer.algo} on {args.sim}"

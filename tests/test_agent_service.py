@@ -252,3 +252,17 @@ def test_eval_json_has_every_figure_for_policy_and_baseline():
         assert figures <= set(result_of_policy["figures"])
         assert len(result_of_policy["episodes"]) == 2
     assert "S1 no crashes" in report["acceptance"]
+
+
+def test_the_documented_policy_command_runs_in_short_form(tmp_path):
+    out = tmp_path / "c172.pt"
+    result = subprocess.run(
+        ["make", "--no-print-directory", "-o", ".venv/.installed", "policy",
+         f"POLICY_RUN={tmp_path / 'run'}", f"POLICY_OUT={out}", "POLICY_STAGE1_STEPS=1024",
+         "POLICY_STEPS=2048"],
+        cwd=Path(__file__).parents[1], capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout + result.stderr
+    policy = load_policy(out)
+    assert policy.metadata["global_step"] == 2048
+    assert policy.name == "c172:train-ppo"
