@@ -8,15 +8,18 @@ costs a training loop.
    and writes a real zstd MCAP file. Reported: what was sent, received and written per
    second, drops (queue full) and messages lost on the way (sent - received), and how long
    the writer needed after the last message to have everything on disk.
-2. **Training.** A lockstep ``RemoteVectorEnv`` of ``--envs`` C172s on a bridge process,
-   stepped with random actions, stands in for training (the agent's trainer does not exist
-   yet: this measures the stepping loop only, the worst case, with no policy update to
-   dilute the cost). Rounds alternate: without a subscriber; with a subscriber that does
-   nothing (the bridge then builds and publishes a ``State`` per instance and step, which is
-   what any subscriber costs); and with ``recording(env.bus.session, path)`` on the loop's
-   own session (what ``--record`` does). Ratios are medians of the per-round ratios.
+2. **Training.** Real training: PPO (``agent.trainer.Trainer``, ``make_config("ppo",
+   num_envs=--envs)``, the C172 observation bounds and progress shaping, torch on one thread)
+   on a lockstep ``RemoteVectorEnv`` of ``--envs`` C172s hosted by a ``skybridge bridge
+   --sim c172:hold`` process. Rounds of ``--updates`` updates alternate: without a recorder;
+   with ``skybridge record`` in its own process, as a user runs it beside training (started
+   before the round, stopped with SIGTERM after it); and with ``recording(session, path)``
+   on the trainer's own session (what ``--record`` does). Reported: every round's env steps
+   per second (rollouts and updates together), the medians, and the medians of the per-round
+   ratios to the round without, so noise on a shared machine shows.
 
     python bench/recorder.py [--rates 25000 50000 max] [--seconds 4] [--envs 16] [--rounds 5]
+                             [--updates 6]
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -32,14 +36,19 @@ import time
 from contextlib import ExitStack
 from pathlib import Path
 
-import numpy as np
+import torch
 
+from agent.sims import C172_OBSERVATION_BOUNDS, c172_progress
+from agent.trainer import Trainer, make_config
 from bridge.client import RemoteVectorEnv
 from bridge.session import open_session
 from recordings.inspect import inspect_recording
 from recordings.recorder import Recorder, recording
 
 KEYS = 16
+SUBSCRIBE_S = 0.5  # for a new subscriber to reach the bridge before a round starts
+VARIANTS = ("without", "process", "in_process")
+LABELS = {"without": "without", "process": "skybridge record", "in_process": "in-process --record"}
 PUBLISHER = """
 import json, sys, time
 import zenoh
@@ -109,57 +118,93 @@ def rate_run(router: str, rate: float, seconds: float, folder: Path) -> dict[str
 
 
 def start_bridge(router: str, name: str, count: int) -> subprocess.Popen:
-    command = [sys.executable, "-m", "sim.cli", "bridge", "--count", str(count), "--name", name]
-    return subprocess.Popen(
-        [*command, "--connect", router], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
+    command = [sys.executable, "-m", "sim.cli", "bridge", "--sim", "c172:hold"]
+    command += ["--count", str(count), "--name", name, "--connect", router]
+    return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-def steps_per_s(envs: RemoteVectorEnv, actions: np.ndarray, seconds: float) -> float:
-    steps, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        for action in actions:
-            envs.step(action)
-            steps += 1
-    return steps / (time.perf_counter() - start)
+class RecordProcess:
+    """``skybridge record`` in its own process, as a user runs it beside training."""
+
+    def __init__(self, router: str, path: Path) -> None:
+        self.log = path.with_suffix(".log")
+        command = [sys.executable, "-m", "sim.cli", "record", "-o", str(path)]
+        with open(self.log, "w") as log:
+            self.process = subprocess.Popen(
+                [*command, "--connect", router], stdout=subprocess.PIPE, stderr=log, text=True
+            )
+        deadline = time.monotonic() + 60
+        while "recording " not in self.log.read_text():  # its first line: it has subscribed
+            if self.process.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"skybridge record did not start: {self.log.read_text()}")
+            time.sleep(0.05)
+        time.sleep(SUBSCRIBE_S)  # the bridge sees the subscriber and starts publishing State
+
+    def close(self) -> tuple[int, int]:
+        """SIGTERM (the file is finished); the messages it wrote and dropped."""
+        self.process.terminate()
+        out, _ = self.process.communicate(timeout=60)
+        found = re.search(r"recorded (\d+) messages .*?, (\d+) dropped", out)
+        if self.process.returncode != 0 or found is None:
+            raise RuntimeError(f"skybridge record failed: {out} {self.log.read_text()}")
+        return int(found[1]), int(found[2])
 
 
-def training_run(router: str, n: int, rounds: int, seconds: float, folder: Path) -> dict:
-    """Rounds of: no subscriber; a subscriber that does nothing (what the bridge pays to
-    publish ``State`` for anyone); ``--record``. Medians of the ratios to the first."""
+def train_rate(trainer: Trainer, updates: int) -> float:
+    """Env steps per second over ``updates`` PPO updates (rollouts and updates together)."""
+    start_step, start = trainer.global_step, time.perf_counter()
+    trainer.train(start_step + updates * trainer.config.batch_size)
+    return (trainer.global_step - start_step) / (time.perf_counter() - start)
+
+
+def training_run(router: str, n: int, rounds: int, updates: int, folder: Path) -> dict:
+    """Rounds of PPO training: without a recorder; with ``skybridge record`` in its own
+    process; with ``recording(session, path)`` in the trainer's process (``--record``)."""
     envs = RemoteVectorEnv("c172", n, connect=[router], bridges=["bench-rec"], discover_timeout=60)
-    envs.reset(seed=0)
-    rng = np.random.default_rng(0)
-    actions = rng.uniform(-0.3, 0.3, size=(64, n, 4)).astype(np.float32)
-    steps_per_s(envs, actions, 0.5)  # warm up
-    session = envs.bus.session
-    rates: dict[str, list[float]] = {"without": [], "subscriber": [], "with": []}
-    written = dropped = 0
+    trainer = Trainer(
+        envs,
+        "ppo",
+        make_config("ppo", num_envs=n),
+        seed=0,
+        observation_bounds=C172_OBSERVATION_BOUNDS,
+        shaping=c172_progress,
+    )
+    train_rate(trainer, 1)  # warm up: the first reset, torch's first passes
+    rates: dict[str, list[float]] = {name: [] for name in VARIANTS}
+    written = dict.fromkeys(VARIANTS, 0)
+    dropped = dict.fromkeys(VARIANTS, 0)
     for k in range(rounds):
-        rates["without"].append(steps_per_s(envs, actions, seconds))
-        subscriber = session.declare_subscriber("skybridge/**", lambda sample: None)
-        time.sleep(0.2)  # the bridge sees the subscriber and starts publishing State
-        rates["subscriber"].append(steps_per_s(envs, actions, seconds))
-        subscriber.undeclare()
-        path = folder / f"train-{k}.mcap"
-        with recording(session, path) as recorder:
-            time.sleep(0.2)
-            rates["with"].append(steps_per_s(envs, actions, seconds))
-        stats = recorder.stats()
-        written += stats.written
-        dropped += stats.dropped
-        path.unlink()
+        rates["without"].append(train_rate(trainer, updates))
+        recorder = RecordProcess(router, folder / f"process-{k}.mcap")
+        try:
+            rates["process"].append(train_rate(trainer, updates))
+        finally:
+            counts = recorder.close()
+        written["process"] += counts[0]
+        dropped["process"] += counts[1]
+        with recording(envs.bus.session, folder / f"inproc-{k}.mcap") as in_process:
+            time.sleep(SUBSCRIBE_S)
+            rates["in_process"].append(train_rate(trainer, updates))
+        stats = in_process.stats()
+        written["in_process"] += stats.written
+        dropped["in_process"] += stats.dropped
+        for path in folder.glob("*-*.mcap"):
+            path.unlink()
     envs.close()
     base = rates["without"]
+    ratios = {
+        name: [r / b for r, b in zip(rates[name], base, strict=True)]
+        for name in VARIANTS
+        if name != "without"
+    }
     return {
-        **{name: statistics.median(r) * n for name, r in rates.items()},
-        "ratio": statistics.median(w / b for w, b in zip(rates["with"], base, strict=True)),
-        "ratios": [w / b for w, b in zip(rates["with"], base, strict=True)],
-        "subscriber_ratio": statistics.median(
-            s / b for s, b in zip(rates["subscriber"], base, strict=True)
-        ),
+        "rates": rates,
+        "median": {name: statistics.median(r) for name, r in rates.items()},
+        "ratios": ratios,
+        "ratio": {name: statistics.median(r) for name, r in ratios.items()},
         "written": written,
         "dropped": dropped,
+        "batch": trainer.config.batch_size,
     }
 
 
@@ -173,9 +218,10 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=4.0, help="per rate run")
     parser.add_argument("--envs", type=int, default=16)
     parser.add_argument("--rounds", type=int, default=5)
-    parser.add_argument("--train-seconds", type=float, default=2.0, help="per loop per round")
+    parser.add_argument("--updates", type=int, default=6, help="PPO updates per round")
     parser.add_argument("--router", default="tcp/127.0.0.1:17518", help="where the router listens")
     args = parser.parse_args()
+    torch.set_num_threads(1)  # as the trainer's CLI runs; the cores are the bridge's too
     with ExitStack() as stack:
         folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="bench-rec-")))
         router = open_session("router", connect=[], listen=[args.router])
@@ -198,22 +244,27 @@ def main() -> None:
         bridge = start_bridge(args.router, "bench-rec", args.envs)
         stack.callback(bridge.wait, 10)
         stack.callback(bridge.terminate)
-        t = training_run(args.router, args.envs, args.rounds, args.train_seconds, folder)
+        t = training_run(args.router, args.envs, args.rounds, args.updates, folder)
         print(
-            f"training stand-in: lockstep RemoteVectorEnv, N={args.envs}, random actions, "
-            f"{args.rounds} alternating rounds x {args.train_seconds:g} s"
+            f"training: PPO (agent.trainer.Trainer) on a lockstep RemoteVectorEnv of "
+            f"{args.envs} C172s, bridge in another process, torch on 1 thread; "
+            f"{args.rounds} alternating rounds x {args.updates} updates x {t['batch']} env steps"
         )
-        print(f"  without --record      : {t['without']:>9.0f} env-steps/s")
-        print(
-            f"  bare subscriber       : {t['subscriber']:>9.0f} env-steps/s "
-            f"(ratio {t['subscriber_ratio']:.3f}: the bridge publishing State at every step)"
-        )
-        print(f"  with --record         : {t['with']:>9.0f} env-steps/s")
-        print(
-            f"  ratio with / without  : {t['ratio']:>9.3f} (rounds: "
-            + " ".join(f"{r:.3f}" for r in t["ratios"])
-            + f"); recorded {t['written']} messages, {t['dropped']} dropped"
-        )
+        print("  per round, env-steps/s: " + " | ".join(LABELS[name] for name in VARIANTS))
+        for k, row in enumerate(zip(*(t["rates"][name] for name in VARIANTS), strict=True)):
+            print(f"    round {k + 1}: " + " ".join(f"{rate:>9.0f}" for rate in row))
+        print(f"  without a recorder      : {t['median']['without']:>9.0f} env-steps/s (median)")
+        for name in VARIANTS[1:]:
+            print(
+                f"  {LABELS[name]:<24}: {t['median'][name]:>9.0f} env-steps/s, "
+                f"recorded {t['written'][name]} messages in all, {t['dropped'][name]} dropped"
+            )
+        for name in VARIANTS[1:]:
+            print(
+                f"  ratio with / without    : {t['ratio'][name]:>9.3f} {LABELS[name]} (rounds: "
+                + " ".join(f"{r:.3f}" for r in t["ratios"][name])
+                + ")"
+            )
 
 
 if __name__ == "__main__":

@@ -5,6 +5,15 @@ query and never in between. Real time free-runs every unpaused instance at ``spe
 wall clock on the latest control put on its ``ctrl`` key. Either way every step publishes the
 instance's telemetry on its ``state`` key (when anyone subscribes to it).
 
+Publications cost the training loop nothing they need not. A query's ``State`` and ``Event``
+messages are built while it is served (the telemetry as it is then), but encoded and put only
+after its reply has gone: a lockstep client gets its observations first and computes its next
+actions while the bridge publishes, on the other core, instead of waiting for the puts and the
+Zenoh transmission they wake. The order of one instance's messages is kept, and every message
+of a query is on the bus before the next query is served. ``State`` records are built only for
+instances whose ``state`` key has a subscriber (the publisher's matching status); the puts use
+Zenoh's default batching (``express=True`` costs a send per message, several times more).
+
 All queries are served in arrival order by one thread, so a query sees the instances exactly
 as the previous one left them. A query is validated whole before any instance moves: a bad
 request is answered with an error and changes nothing.
@@ -111,6 +120,8 @@ class Bridge:
         self._last_error = ""
         self._busy_s = 0.0
         self._listened = [False] * count
+        # (publisher, message) built by the query being served, put after its reply.
+        self._outbox: list[tuple[zenoh.Publisher, State | Event]] = []
         self._inbox: queue.SimpleQueue[zenoh.Query | None] = queue.SimpleQueue()
         self._declared: list[Any] = []
         self._tokens: list[Any] = []
@@ -176,7 +187,7 @@ class Bridge:
             started = time.perf_counter()
             try:
                 payload = query.payload.to_bytes() if query.payload is not None else None
-                reply = self.handle(str(query.key_expr), payload)
+                reply = self._answer(str(query.key_expr), payload)
                 query.reply(query.key_expr, encode(reply), encoding=_JSON)
                 self._counts["served"] += 1
             except ProtocolError as exc:
@@ -188,11 +199,22 @@ class Bridge:
                 query.reply_err(encode(error.to_reply()), encoding=_JSON)
                 self._reject(error)
             finally:
-                query.drop()
+                query.drop()  # sends the final reply: the client's query completes
+                with self._lock:
+                    self._send_outbox()
                 self._busy_s += time.perf_counter() - started
 
     def handle(self, key: str, payload: bytes | None) -> Any:
-        """Answer one query on ``key`` (under this bridge) with ``payload``; raise ProtocolError."""
+        """Answer one query on ``key`` (under this bridge) with ``payload``; raise ProtocolError.
+        What the query publishes is on the bus when this returns."""
+        try:
+            return self._answer(key, payload)
+        finally:
+            with self._lock:
+                self._send_outbox()
+
+    def _answer(self, key: str, payload: bytes | None) -> Any:
+        """:meth:`handle`, leaving the query's publications in the outbox."""
         parts = key[len(self.keys.base) + 1 :].split("/")
         if len(parts) == 1 and parts[0] == "info":
             return self.info()
@@ -381,30 +403,32 @@ class Bridge:
         return obs, reward, terminated, truncated, info
 
     def _publish_state(self, i: int) -> None:
+        """Queue instance ``i``'s ``State`` as it is now (caller holds the lock)."""
         if not self._listened[i]:
             return  # nobody subscribes: skip building the record
         state = State(
-            bridge=self.keys.bridge,
-            instance=i,
-            episode=self._episodes[i],
-            step=self._steps[i],
-            paused=self._paused[i],
-            stamp_ns=time.time_ns(),
-            telemetry=self.spec.telemetry(self.envs[i]),
+            self.keys.bridge,
+            i,
+            self._episodes[i],
+            self._steps[i],
+            self._paused[i],
+            time.time_ns(),
+            self.spec.telemetry(self.envs[i]),
         )
-        self._state_pubs[i].put(encode(state))
+        self._outbox.append((self._state_pubs[i], state))
 
     def _publish_event(self, i: int, kind: EventKind, detail: str = "") -> None:
+        """Queue an ``Event`` of instance ``i`` (caller holds the lock)."""
         event = Event(
-            bridge=self.keys.bridge,
-            instance=i,
-            episode=self._episodes[i],
-            step=self._steps[i],
-            stamp_ns=time.time_ns(),
-            kind=kind,
-            detail=detail,
+            self.keys.bridge, i, self._episodes[i], self._steps[i], time.time_ns(), kind, detail
         )
-        self._event_pubs[i].put(encode(event))
+        self._outbox.append((self._event_pubs[i], event))
+
+    def _send_outbox(self) -> None:
+        """Encode and put the queued messages in their order (caller holds the lock)."""
+        outbox, self._outbox = self._outbox, []
+        for publisher, message in outbox:
+            publisher.put(encode(message))
 
     def _on_matching(self, i: int):
         def update(status: zenoh.MatchingStatus) -> None:
@@ -443,6 +467,7 @@ class Bridge:
                         self._reset_one(i, self.seed + i if first else None, None)
                     else:
                         self._step_one(i, self._controls[i])
+                self._send_outbox()
             deadline += period
             delay = deadline - time.monotonic()
             if delay < -1.0:  # fell more than a second behind: start the schedule afresh

@@ -253,14 +253,16 @@ class Deriver:
     the telemetry's ``time_s``, or the message's ``stamp_ns`` without it), so a lockstep flight
     that runs far faster than real time keeps its track, and at most ``budget_hz`` times per
     second of ``stamp_ns`` over all aircraft (shared evenly), so lockstep training at
-    thousands of steps a second does not pay for a view nobody can follow at that speed. The
+    thousands of steps a second does not pay for a view nobody can follow at that speed (500 a
+    second: 31 a second for each of 16 aircraft; these fixes were a third of a recorder's CPU
+    time at 2000 while 16 aircraft trained at 3000 steps a second). The
     first state of an episode always gets its fix. The scene model goes out once a second of
     ``stamp_ns``; events always. The result depends on the payloads and their order only, so a
     replayed stream derives the same messages.
     """
 
     hz: float = 10.0
-    budget_hz: float = 2000.0
+    budget_hz: float = 500.0
     origin: tuple[float, float] | None = None  # latitude, longitude of the map frame's origin
     _aircraft: dict[str, _Aircraft] = field(default_factory=dict)
 

@@ -20,6 +20,9 @@ Beside the raw channels go Foxglove well-known messages derived from ``State`` a
 
 The subscriber callback only stamps the sample and queues it; a writer thread does the rest.
 What the queue cannot hold (``max_queue`` samples) is dropped and counted, never blocked on.
+While samples keep coming the writer drains the queue every few milliseconds instead of
+waking for each one (see :meth:`Recorder._run`): on a training bus that publishes a
+``State`` per aircraft and step, per-sample wake-ups cost more CPU than the writing does.
 
 Zenoh's ``*`` and ``**`` never match a chunk that starts with ``@``: to record such keys, name
 them in ``keys`` explicitly. Lockstep ``step`` / ``reset`` queries are request and reply, not
@@ -83,6 +86,7 @@ LIBRARY = f"skybridge-recorder/{PROTOCOL_VERSION} mcap-python/{mcap.__version__}
 METADATA_NAME = "skybridge.recording"
 _STOP = object()
 _QUIET_S = 0.05
+_POLL_S = 0.005  # how long the writer lets a burst of samples gather (see Recorder._run)
 _SEQUENCE_MASK = 0xFFFFFFFF
 
 
@@ -98,7 +102,7 @@ class RecorderConfig:
     chunk_bytes: int = 256 * 1024  # uncompressed chunk size before a chunk is closed early
     foxglove: bool = True  # derive Foxglove well-known channels
     foxglove_hz: float = 10.0  # location and transform per aircraft and simulated second
-    foxglove_budget_hz: float = 2000.0  # ... and per wall-clock second over all aircraft
+    foxglove_budget_hz: float = 500.0  # ... and per wall-clock second over all aircraft
     max_queue: int = 1_000_000  # samples waiting for the writer; beyond, they are dropped
     fsync: bool = False  # also fsync at every flush (power loss, not just a killed process)
 
@@ -266,12 +270,26 @@ class Recorder:
         deadline: float | None = None  # when the oldest unflushed message must be flushed
         stopping = False
         since_check = 0
+        busy = False  # samples have been arriving: poll, do not block per sample
         while True:
-            timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
             try:
-                item = self._queue.get(timeout=timeout)
+                item = self._queue.get_nowait()
+                busy = True
             except queue.Empty:
                 item = None
+            if item is None and busy:
+                # Let the next samples gather: a blocking get() per sample would wake this
+                # thread (and hand the GIL over) once per message, which costs far more
+                # than writing it; a training loop's lockstep bridges publish in bursts.
+                busy = False
+                time.sleep(_POLL_S)
+            elif item is None:
+                timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
+                try:
+                    item = self._queue.get(timeout=timeout)
+                    busy = True
+                except queue.Empty:
+                    item = None
             if item is _STOP:
                 if stopping:
                     break

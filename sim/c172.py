@@ -108,6 +108,36 @@ STATE_PROPERTIES: tuple[str, ...] = (
     "attitude/psi-rad",
 )
 FAILURE_PROPERTIES: tuple[str, ...] = ("gear/wow", "position/h-agl-ft")
+# The properties behind :meth:`C172Env.telemetry`, in the order it unpacks them.
+TELEMETRY_PROPERTIES: tuple[str, ...] = (
+    "simulation/sim-time-sec",
+    "position/lat-geod-deg",
+    "position/long-gc-deg",
+    "position/h-sl-ft",
+    "position/h-agl-ft",
+    "attitude/psi-deg",
+    "attitude/theta-deg",
+    "attitude/phi-deg",
+    "velocities/p-rad_sec",
+    "velocities/q-rad_sec",
+    "velocities/r-rad_sec",
+    "velocities/vc-kts",
+    "velocities/vtrue-kts",
+    "velocities/vg-fps",
+    "velocities/h-dot-fps",
+    "velocities/v-north-fps",
+    "velocities/v-east-fps",
+    "velocities/v-down-fps",
+    "forces/load-factor",
+    "aero/alpha-deg",
+    "aero/beta-deg",
+    "fcs/left-aileron-pos-deg",
+    "fcs/elevator-pos-deg",
+    "fcs/rudder-pos-deg",
+    "fcs/throttle-pos-norm",
+    "propulsion/engine/engine-rpm",
+    "gear/wow",
+)
 
 _OBS_LIMIT = np.array(
     [720.0, 720.0, 720.0, 60_000.0, 90.0, 180.0, 1000.0, 1000.0, 1000.0, 60_000.0, 180.0],
@@ -200,6 +230,9 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
         self._control_setters = tuple(self.sim.node(n).set_double_value for n in CONTROL_PROPERTIES)
         self._state_getters = tuple(self.sim.node(n).get_double_value for n in STATE_PROPERTIES)
         self._wow, self._agl = (self.sim.node(n).get_double_value for n in FAILURE_PROPERTIES)
+        self._telemetry_getters = tuple(
+            self.sim.node(n).get_double_value for n in TELEMETRY_PROPERTIES
+        )
         self._episode = self.task
         self._target = self.task.target
         self._schedule: list[tuple[int, Target]] = []
@@ -354,36 +387,70 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
         )
 
     def telemetry(self) -> dict[str, float | bool]:
-        """The full state record for the bus, MCAP and MAVLink (SI-free aviation units)."""
-        fdm = self.sim.fdm
+        """The full state record for the bus, MCAP and MAVLink (SI-free aviation units).
+
+        The bridge builds one after every step for each instance anyone subscribes to, so the
+        properties are read through the node accessors bound in ``__init__``
+        (:data:`TELEMETRY_PROPERTIES` order): the same doubles ``fdm[name]`` returns, without
+        its per-call property-name lookup.
+        """
+        (
+            time_s,
+            latitude,
+            longitude,
+            altitude,
+            altitude_agl,
+            psi,
+            theta,
+            phi,
+            p,
+            q,
+            r,
+            kcas,
+            ktas,
+            groundspeed_fps,
+            h_dot_fps,
+            v_north,
+            v_east,
+            v_down,
+            load_factor,
+            alpha,
+            beta,
+            aileron,
+            elevator,
+            rudder,
+            throttle,
+            rpm,
+            wow,
+        ) = [get() for get in self._telemetry_getters]
         return {
-            "time_s": fdm["simulation/sim-time-sec"],
-            "latitude_deg": fdm["position/lat-geod-deg"],
-            "longitude_deg": fdm["position/long-gc-deg"],
-            "altitude_ft": fdm["position/h-sl-ft"],
-            "altitude_agl_ft": fdm["position/h-agl-ft"],
-            "heading_true_deg": fdm["attitude/psi-deg"],
-            "pitch_deg": fdm["attitude/theta-deg"],
-            "roll_deg": fdm["attitude/phi-deg"],
-            "roll_rate_dps": fdm["velocities/p-rad_sec"] * _RAD2DEG,
-            "pitch_rate_dps": fdm["velocities/q-rad_sec"] * _RAD2DEG,
-            "yaw_rate_dps": fdm["velocities/r-rad_sec"] * _RAD2DEG,
-            "airspeed_kcas": fdm["velocities/vc-kts"],
-            "airspeed_ktas": fdm["velocities/vtrue-kts"],
-            "groundspeed_kts": fdm["velocities/vg-fps"] / FPS_PER_KT,
-            "vertical_speed_fpm": fdm["velocities/h-dot-fps"] * 60.0,
-            "velocity_north_fps": fdm["velocities/v-north-fps"],
-            "velocity_east_fps": fdm["velocities/v-east-fps"],
-            "velocity_down_fps": fdm["velocities/v-down-fps"],
-            "load_factor": fdm["forces/load-factor"],
-            "alpha_deg": fdm["aero/alpha-deg"],
-            "beta_deg": fdm["aero/beta-deg"],
-            "aileron_deg": fdm["fcs/left-aileron-pos-deg"],
-            "elevator_deg": fdm["fcs/elevator-pos-deg"],
-            "rudder_deg": fdm["fcs/rudder-pos-deg"],
-            "throttle": fdm["fcs/throttle-pos-norm"],
-            "engine_rpm": fdm["propulsion/engine/engine-rpm"],
-            "on_ground": fdm["gear/wow"] > 0.0,
+            "time_s": time_s,
+            "latitude_deg": latitude,
+            "longitude_deg": longitude,
+            "altitude_ft": altitude,
+            "altitude_agl_ft": altitude_agl,
+            "heading_true_deg": psi,
+            "pitch_deg": theta,
+            "roll_deg": phi,
+            "roll_rate_dps": p * _RAD2DEG,
+            "pitch_rate_dps": q * _RAD2DEG,
+            "yaw_rate_dps": r * _RAD2DEG,
+            "airspeed_kcas": kcas,
+            "airspeed_ktas": ktas,
+            "groundspeed_kts": groundspeed_fps / FPS_PER_KT,
+            "vertical_speed_fpm": h_dot_fps * 60.0,
+            "velocity_north_fps": v_north,
+            "velocity_east_fps": v_east,
+            "velocity_down_fps": v_down,
+            "load_factor": load_factor,
+            "alpha_deg": alpha,
+            "beta_deg": beta,
+            "aileron_deg": aileron,
+            "elevator_deg": elevator,
+            "rudder_deg": rudder,
+            "throttle": throttle,
+            "engine_rpm": rpm,
+            "on_ground": wow > 0.0,
             "target_heading_deg": self._target.heading_deg,
             "target_altitude_ft": self._target.altitude_ft,
         }

@@ -284,6 +284,27 @@ def test_inspect_reports_topics_rates_and_episode_outcomes(flight, capsys):
     assert "skybridge.State" in table
 
 
+def test_each_instance_publishes_its_states_and_events_in_order(flight):
+    # The bridge puts a query's messages after its reply: their order per instance is kept.
+    stream = defaultdict(list)
+    with flight.open("rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            leaf = channel.topic.rsplit("/", 1)[-1]
+            if channel.topic.startswith("skybridge/c172/rec/") and leaf in ("state", "event"):
+                decoded = decode(message.data, State if leaf == "state" else Event)
+                kind = "state" if leaf == "state" else decoded.kind
+                stream[decoded.instance].append((kind, decoded.episode, decoded.step))
+    for messages in stream.values():
+        for before, (kind, episode, step), after in zip(
+            messages, messages[1:], messages[2:], strict=False
+        ):
+            if kind == "episode_start":  # then the reset's state
+                assert after == ("state", episode, 0)
+            if kind == "episode_end":  # after the last step's state
+                assert before == ("state", episode, step)
+    assert ("episode_end", 1, 20) in stream[0]
+
+
 def test_plot_writes_a_png(flight, tmp_path, capsys):
     out = tmp_path / "plot.png"
     assert main(["plot", str(flight), "-o", str(out), "--aircraft", "c172/rec/1"]) == 0

@@ -15,7 +15,7 @@ def test_recorder_bench_reports_rates_drops_and_the_training_ratio():
             sys.executable,
             str(ROOT / "bench" / "recorder.py"),
             *("--rates", "2000", "max", "--seconds", "0.5", "--envs", "2"),
-            *("--rounds", "1", "--train-seconds", "0.3", "--router", free_endpoint()),
+            *("--rounds", "1", "--updates", "1", "--router", free_endpoint()),
         ],
         capture_output=True,
         text=True,
@@ -31,3 +31,4 @@ def test_recorder_bench_reports_rates_drops_and_the_training_ratio():
         assert int(received) == int(written)  # every received message is in the file
         assert int(dropped) == 0
     assert "ratio with / without" in result.stdout
+    assert "skybridge record" in result.stdout  # the recorder in its own process ran too
