@@ -130,7 +130,7 @@ class Autopilot:
             self._publish_status(obs, info, "autopilot", force=retargeted)
             if on_step is not None:
                 on_step(obs, action, reward, terminated, truncated, info)
-            if terminated or truncated:
+            if (terminated or truncated) and (max_steps is None or flown < max_steps):
                 next_seed = None if seed is None else seed + self.episode
                 obs, info = self.env.reset(seed=next_seed, options=options)
                 self.episode, self.step = self.episode + 1, 0
