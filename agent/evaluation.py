@@ -255,7 +255,7 @@ def episode_figures(log: FlightLog, seed: int, from_start: bool) -> EpisodeFigur
     changed = np.asarray(log.target_changed, dtype=bool)[finite]
     time_s = log.time_s[finite]
     starts = [0] if from_start else np.flatnonzero(changed).tolist()
-    ends = [*starts[1:], len(obs)]
+    ends = [*starts[1:], len(obs)] if starts else []  # a crash may come before any change
     responses = tuple(
         step_response(obs[a:b], in_band[a:b], time_s[a:b], 0.0 if from_start else time_s[a])
         for a, b in zip(starts, ends, strict=True)

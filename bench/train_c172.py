@@ -160,7 +160,12 @@ def train_sb3(run: Run, algo: str, args: argparse.Namespace) -> Path:
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
 
-    envs = make_vec_env(sim.C172_ENV_ID, n_envs=NUM_ENVS, seed=args.seed, env_kwargs={"task": TASK})
+    envs = make_vec_env(
+        sim.C172_ENV_ID,
+        n_envs=NUM_ENVS,
+        seed=args.seed,
+        env_kwargs={"task": TASK, "render_mode": None},
+    )
     model = (A2C if algo == "a2c" else PPO)("MlpPolicy", envs, seed=args.seed, device="cpu")
     clock = Clock()
 

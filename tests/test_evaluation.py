@@ -191,3 +191,14 @@ def test_a_learned_policy_needs_a_loader():
     with pytest.raises(ValueError, match="path"):
         PolicySpec("file")
     assert load(PID_BASELINE, agent_hz=10.0).dt == pytest.approx(0.1)
+
+
+def test_an_episode_that_ends_before_its_first_target_change_has_no_responses():
+    log = FlightLog(agent_hz=10.0)
+    obs = np.zeros(11, dtype=np.float32)
+    info = {"target_heading_deg": 164.0, "target_altitude_ft": 6000.0, "in_band": True}
+    log.record(obs, np.zeros(4), 1.0, False, False, info)
+    log.record(obs, np.zeros(4), -1.0, True, False, {**info, "termination_reason": "x"})
+    figures = episode_figures(log, seed=0, from_start=False)
+    assert figures.responses == ()
+    assert figures.crashed
