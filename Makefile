@@ -27,25 +27,14 @@ bench: $(STAMP)
 	$(BIN)/python bench/recorder.py
 	$(BIN)/python bench/train_c172.py
 
-# The shipped policy: PPO on the seed task in one-minute episodes, then on target steps.
+# The shipped policy: PPO, seed 0, on the seed task in one-minute episodes (deterministic:
+# the same command writes the same file).
 POLICY_RUN ?= runs/policy-c172
 POLICY_OUT ?= agent/policies/c172.pt
-POLICY_STAGE1_STEPS ?= 400000
-POLICY_STEPS ?= 2000000
+POLICY_STEPS ?= 400000
 policy: $(STAMP)
 	$(BIN)/skybridge agent train --sim c172:hold-short --algo ppo --seed 0 --quiet \
-		--steps $(POLICY_STAGE1_STEPS) --run-dir $(POLICY_RUN)
-	$(BIN)/skybridge agent train --sim c172:train --resume --quiet \
 		--steps $(POLICY_STEPS) --run-dir $(POLICY_RUN) --export $(POLICY_OUT)
-
-# The CPU build of PyTorch goes in first, pinned: an unpinned torch would pull a CUDA build.
-$(STAMP): pyproject.toml
-	$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || \
-		{ echo "Python >= 3.11 is required (set PYTHON=...)"; exit 1; }
-	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[dev]'
-	touch $(STAMP)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis *.egg-info

@@ -45,11 +45,12 @@ class Waypoint:
 
 
 # From the seed task's random start (+-300 ft, +-45 deg around 164 deg / 6000 ft): a turn, a
-# climb, then a turn back while descending.
+# climb, then back to the start's target. The shipped policy learned the seed task's offsets,
+# so each change stays within them (see docs/agent.md, "Known limits").
 MISSION = (
-    Waypoint(40.0, AgentTarget(heading_deg=220.0)),
-    Waypoint(80.0, AgentTarget(altitude_ft=6400.0)),
-    Waypoint(130.0, AgentTarget(heading_deg=140.0, altitude_ft=6100.0)),
+    Waypoint(40.0, AgentTarget(heading_deg=200.0)),
+    Waypoint(90.0, AgentTarget(altitude_ft=6250.0)),
+    Waypoint(140.0, AgentTarget(heading_deg=164.0, altitude_ft=6000.0)),
 )
 
 

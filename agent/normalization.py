@@ -15,8 +15,9 @@ class RunningNormalizer:
     ``[-clip, clip]``.
 
     The bounds are domain knowledge, not statistics: a C172 policy sees altitude errors beyond
-    +-500 ft as +-500 ft, so a 2000 ft step looks like a large step it has trained on rather
-    than a state it has never seen. The statistics update only while ``training`` is true; a
+    +-300 ft as +-300 ft, so a 2000 ft step looks like a large step it has trained on rather
+    than a state it has never seen. A pair ``(v, v)`` pins an input to ``v``, which normalises
+    to 0: the policy ignores it. The statistics update only while ``training`` is true; a
     loaded policy is frozen.
     """
 
@@ -34,9 +35,9 @@ class RunningNormalizer:
             bounds = [(-np.inf, np.inf)] * shape[0]
         self.low = np.array([low for low, _ in bounds], dtype=np.float64)
         self.high = np.array([high for _, high in bounds], dtype=np.float64)
-        if self.low.shape != self.mean.shape or not (self.low < self.high).all():
+        if self.low.shape != self.mean.shape or not (self.low <= self.high).all():
             raise ValueError(
-                f"need one (low, high) pair with low < high per observation, got {list(bounds)}"
+                f"need one (low, high) pair with low <= high per observation, got {list(bounds)}"
             )
         self.clip, self.epsilon = clip, epsilon
         self.training = True

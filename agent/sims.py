@@ -14,13 +14,25 @@ import numpy as np
 import sim
 from agent.onpolicy import Shaping
 
-# C172 inputs that are clipped before normalisation (see agent.normalization): altitude errors
-# beyond +-300 ft and heading errors beyond +-45 deg look like the initial offsets of the seed
-# task, so a 2000 ft or 180 deg step is flown like the largest offsets trained on.
+# How a C172 policy sees the 11 observations (see agent.normalization). Altitude errors beyond
+# +-300 ft and heading errors beyond +-45 deg look like the seed task's largest initial offsets,
+# so a 2000 ft or 180 deg step is flown like the largest offsets trained on. The absolute
+# altitude and the north / east velocities are pinned (ignored): through them a policy trained
+# on one target learns that target's altitude and direction instead of following the errors.
+_FREE = (-float("inf"), float("inf"))
+_IGNORED = (0.0, 0.0)
 C172_OBSERVATION_BOUNDS = (
-    *[(-float("inf"), float("inf"))] * 9,
-    (-300.0, 300.0),
-    (-45.0, 45.0),
+    _FREE,  # roll rate
+    _FREE,  # pitch rate
+    _FREE,  # yaw rate
+    _IGNORED,  # altitude
+    _FREE,  # pitch
+    _FREE,  # roll
+    _IGNORED,  # velocity north
+    _IGNORED,  # velocity east
+    _FREE,  # velocity down
+    (-300.0, 300.0),  # altitude error
+    (-45.0, 45.0),  # heading error
 )
 
 
@@ -73,7 +85,7 @@ def _c172_envs(variant: str, num_envs: int) -> gym.vector.VectorEnv:
 AGENT_SIMS: dict[str, AgentSim] = {
     "c172": AgentSim(
         name="c172",
-        train_variant="train",
+        train_variant="hold-short",
         make_envs=_c172_envs,
         observation_bounds=C172_OBSERVATION_BOUNDS,
         shaping=c172_progress,

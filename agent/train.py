@@ -52,7 +52,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--sim",
         default="c172",
         metavar="NAME[:VARIANT]",
-        help="sim and task variant to train on (default c172, on its 'train' task)",
+        help="sim and task variant to train on (default c172, on its 'hold-short' task)",
     )
     parser.add_argument("--algo", choices=("a2c", "ppo"), default="ppo", help="default ppo")
     parser.add_argument(

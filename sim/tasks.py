@@ -256,15 +256,6 @@ TASKS: dict[str, C172Task] = {
     ),
     # The seed task in one-minute episodes: more starts per step of experience, for learning.
     "hold-short": C172Task(initial=_SEED_TASK_START, episode_s=60.0),
-    # For learning the steps: two-minute episodes, a capture from the seed task's offsets and
-    # two target steps, with tighter attitude limits (60 deg bank, 30 deg pitch) so that a
-    # policy learns to turn and climb without nearing the 90 / 45 deg limits of evaluation.
-    "train": C172Task(
-        initial=InitialConditions(altitude_jitter_ft=300.0, heading_jitter_deg=45.0),
-        target_steps=TargetSteps(count=2),
-        limits=Limits(max_roll_deg=60.0, max_pitch_deg=30.0),
-        episode_s=120.0,
-    ),
 }
 
 

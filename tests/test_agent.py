@@ -11,7 +11,13 @@ import sim
 from agent.normalization import RunningNormalizer
 from agent.onpolicy import gae
 from agent.policy import load_policy
-from agent.sims import C172_OBSERVATION_BOUNDS, c172_progress
+from agent.sims import (
+    C172_OBSERVATION_BOUNDS,
+    C172_PROGRESS_ALTITUDE_FT,
+    C172_PROGRESS_CAP,
+    C172_PROGRESS_HEADING_DEG,
+    c172_progress,
+)
 from agent.trainer import Trainer, make_config
 
 SHORT = {"episode_s": 6.0}
@@ -71,17 +77,25 @@ def test_normalizer_bounds_then_normalises_and_round_trips():
     copy.training = normalizer.training = False
     probe = np.array([[0.3, 12.0]])
     np.testing.assert_array_equal(copy(probe), normalizer(probe))
-    with pytest.raises(ValueError, match="low < high"):
-        RunningNormalizer((1,), bounds=[(1.0, 1.0)])
+    with pytest.raises(ValueError, match="low <= high"):
+        RunningNormalizer((1,), bounds=[(1.0, 0.0)])
+    pinned = RunningNormalizer((1,), bounds=[(0.0, 0.0)])
+    for value in (-3.0, 5.0, 1e6):
+        assert pinned(np.array([[value]])).tolist() == [[0.0]]  # an ignored input
 
 
-def test_progress_shaping_rewards_closing_on_the_target_and_ignores_target_changes():
-    before = np.zeros((3, 11), dtype=np.float32)
-    after = np.zeros((3, 11), dtype=np.float32)
-    before[:, 9], after[:, 9] = 100.0, 92.0  # 8 ft closer
-    before[1, 10], after[1, 10] = -20.0, -17.0  # and 3 deg closer
-    reward = c172_progress(before, after, {"target_changed": np.array([False, False, True])})
-    np.testing.assert_allclose(reward, [8 / 40, 8 / 40 + 3 / 15, 0.0], rtol=1e-6)
+def test_progress_shaping_rewards_closing_up_to_a_standard_rate_and_ignores_target_changes():
+    before = np.zeros((4, 11), dtype=np.float32)
+    after = np.zeros((4, 11), dtype=np.float32)
+    before[:, 9] = 100.0
+    after[:, 9] = [99.5, 92.0, 108.0, 99.5]  # closing slowly, closing fast, moving away
+    before[0, 10], after[0, 10] = -20.0, -19.9
+    changed = np.array([False, False, False, True])
+    reward = c172_progress(before, after, {"target_changed": changed})
+    slow = 0.5 / C172_PROGRESS_ALTITUDE_FT + 0.1 / C172_PROGRESS_HEADING_DEG
+    np.testing.assert_allclose(
+        reward, [slow, C172_PROGRESS_CAP, -8.0 / C172_PROGRESS_ALTITUDE_FT, 0.0], rtol=1e-4
+    )
 
 
 def evaluate_return(policy, seeds: list[int]) -> float:
@@ -100,7 +114,7 @@ def evaluate_return(policy, seeds: list[int]) -> float:
 def test_short_training_measurably_improves_the_return(tmp_path, algo):
     torch.set_num_threads(1)
     envs = short_envs(8, task="hold", episode_s=10.0)
-    settings = {"num_envs": 8, "n_steps": 8}
+    settings = {"num_envs": 8, "n_steps": 16}
     if algo == "ppo":
         settings.update(n_steps=32, minibatch_size=128, epochs=4)
     trainer = Trainer(envs, algo, make_config(algo, **settings), 3, C172_OBSERVATION_BOUNDS)

@@ -258,11 +258,10 @@ def test_the_documented_policy_command_runs_in_short_form(tmp_path):
     out = tmp_path / "c172.pt"
     result = subprocess.run(
         ["make", "--no-print-directory", "-o", ".venv/.installed", "policy",
-         f"POLICY_RUN={tmp_path / 'run'}", f"POLICY_OUT={out}", "POLICY_STAGE1_STEPS=1024",
-         "POLICY_STEPS=2048"],
+         f"POLICY_RUN={tmp_path / 'run'}", f"POLICY_OUT={out}", "POLICY_STEPS=2048"],
         cwd=Path(__file__).parents[1], capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert result.returncode == 0, result.stdout + result.stderr
     policy = load_policy(out)
     assert policy.metadata["global_step"] == 2048
-    assert policy.name == "c172:train-ppo"
+    assert policy.name == "c172:hold-short-ppo"
