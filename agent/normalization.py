@@ -17,8 +17,10 @@ class RunningNormalizer:
     The bounds are domain knowledge, not statistics: a C172 policy sees altitude errors beyond
     +-300 ft as +-300 ft, so a 2000 ft step looks like a large step it has trained on rather
     than a state it has never seen. A pair ``(v, v)`` pins an input to ``v``, which normalises
-    to 0: the policy ignores it. The statistics update only while ``training`` is true; a
-    loaded policy is frozen.
+    to 0: the policy ignores it. Each pair ``(i, j)`` of ``magnitudes`` first replaces input
+    ``i`` by the length of the vector ``(x_i, x_j)`` (for the C172: ground speed from the north
+    and east velocities, which does not depend on the heading). The statistics update only
+    while ``training`` is true; a loaded policy is frozen.
     """
 
     def __init__(
@@ -27,6 +29,7 @@ class RunningNormalizer:
         bounds: Sequence[tuple[float, float]] | None = None,
         clip: float = 10.0,
         epsilon: float = 1e-8,
+        magnitudes: Sequence[tuple[int, int]] = (),
     ) -> None:
         self.mean = np.zeros(shape, dtype=np.float64)
         self.var = np.ones(shape, dtype=np.float64)
@@ -40,6 +43,9 @@ class RunningNormalizer:
                 f"need one (low, high) pair with low <= high per observation, got {list(bounds)}"
             )
         self.clip, self.epsilon = clip, epsilon
+        self.magnitudes = np.array(magnitudes, dtype=np.int64).reshape(-1, 2)
+        if (self.magnitudes < 0).any() or (self.magnitudes >= shape[0]).any():
+            raise ValueError(f"magnitude pairs index past {shape[0]} inputs: {list(magnitudes)}")
         self.training = True
 
     def update(self, batch: np.ndarray) -> None:
@@ -54,6 +60,10 @@ class RunningNormalizer:
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """Preprocess ``obs`` (updating the statistics first when training)."""
+        if len(self.magnitudes):
+            obs = np.array(obs, dtype=np.float64)
+            i, j = self.magnitudes[:, 0], self.magnitudes[:, 1]
+            obs[..., i] = np.hypot(obs[..., i], obs[..., j])
         bounded = np.clip(obs, self.low, self.high)
         if self.training:
             self.update(bounded)
@@ -68,6 +78,7 @@ class RunningNormalizer:
             "low": self.low.copy(),
             "high": self.high.copy(),
             "clip": np.float64(self.clip),
+            "magnitudes": self.magnitudes.copy(),
         }
 
     def load_state_dict(self, state: dict[str, np.ndarray | torch.Tensor]) -> None:
@@ -81,6 +92,8 @@ class RunningNormalizer:
             arrays[k] for k in ("mean", "var", "low", "high")
         )
         self.count, self.clip = float(state["count"]), float(state["clip"])
+        if "magnitudes" in state:
+            self.magnitudes = np.asarray(state["magnitudes"], dtype=np.int64).reshape(-1, 2)
 
     def state_tensors(self) -> dict[str, torch.Tensor]:
         """The state as torch tensors, for ``torch.save(..., weights_only=True)`` files."""

@@ -17,8 +17,9 @@ from agent.onpolicy import Shaping
 # How a C172 policy sees the 11 observations (see agent.normalization). Altitude errors beyond
 # +-300 ft and heading errors beyond +-45 deg look like the seed task's largest initial offsets,
 # so a 2000 ft or 180 deg step is flown like the largest offsets trained on. The absolute
-# altitude and the north / east velocities are pinned (ignored): through them a policy trained
-# on one target learns that target's altitude and direction instead of following the errors.
+# altitude is pinned (ignored) and the north / east velocities become the ground speed: through
+# them a policy trained on one target learns that target's altitude and direction instead of
+# following the errors.
 _FREE = (-float("inf"), float("inf"))
 _IGNORED = (0.0, 0.0)
 C172_OBSERVATION_BOUNDS = (
@@ -28,12 +29,13 @@ C172_OBSERVATION_BOUNDS = (
     _IGNORED,  # altitude
     _FREE,  # pitch
     _FREE,  # roll
-    _IGNORED,  # velocity north
+    _FREE,  # velocity north, replaced by the ground speed (C172_MAGNITUDES)
     _IGNORED,  # velocity east
     _FREE,  # velocity down
     (-300.0, 300.0),  # altitude error
     (-45.0, 45.0),  # heading error
 )
+C172_MAGNITUDES = ((6, 7),)  # ground speed, which says how much energy a climb has left
 
 
 def c172_progress(previous: np.ndarray, current: np.ndarray, infos: dict[str, Any]) -> np.ndarray:
@@ -75,6 +77,7 @@ class AgentSim:
     train_variant: str
     make_envs: Callable[[str, int], gym.vector.VectorEnv]
     observation_bounds: tuple[tuple[float, float], ...] | None = None
+    magnitudes: tuple[tuple[int, int], ...] = ()
     shaping: Shaping | None = None
 
 
@@ -88,6 +91,7 @@ AGENT_SIMS: dict[str, AgentSim] = {
         train_variant="hold-short",
         make_envs=_c172_envs,
         observation_bounds=C172_OBSERVATION_BOUNDS,
+        magnitudes=C172_MAGNITUDES,
         shaping=c172_progress,
     ),
 }

@@ -139,8 +139,17 @@ def build(args: argparse.Namespace, stack: contextlib.ExitStack) -> tuple[Traine
         envs = agent_sim.make_envs(variant, num_envs)
     stack.callback(envs.close)
     if args.resume:
-        return Trainer.from_checkpoint(checkpoint, envs), session
-    return Trainer(envs, args.algo, config, args.seed, agent_sim.observation_bounds), session
+        return Trainer.from_checkpoint(checkpoint, envs, agent_sim.shaping), session
+    trainer = Trainer(
+        envs,
+        args.algo,
+        config,
+        args.seed,
+        observation_bounds=agent_sim.observation_bounds,
+        shaping=agent_sim.shaping,
+        magnitudes=agent_sim.magnitudes,
+    )
+    return trainer, session
 
 
 def run(args: argparse.Namespace) -> int:

@@ -54,7 +54,8 @@ class Trainer:
     """Trains ``algo`` with ``config`` on ``envs`` (a next-step-autoreset vector env).
 
     ``observation_bounds`` (one ``(low, high)`` per observation) clip the policy's inputs before
-    normalisation; see :class:`agent.normalization.RunningNormalizer`. ``shaping`` adds a
+    normalisation and ``magnitudes`` turn input pairs into their vector length; see
+    :class:`agent.normalization.RunningNormalizer`. ``shaping`` adds a
     training-only reward term (:data:`agent.onpolicy.Shaping`).
     """
 
@@ -66,6 +67,7 @@ class Trainer:
         seed: int = 0,
         observation_bounds: Sequence[tuple[float, float]] | None = None,
         shaping: Shaping | None = None,
+        magnitudes: Sequence[tuple[int, int]] = (),
     ) -> None:
         if envs.num_envs != config.num_envs:
             raise ValueError(
@@ -76,7 +78,7 @@ class Trainer:
         act_dim = envs.single_action_space.shape[0]
         torch.manual_seed(seed)
         self.model = ActorCritic(obs_dim, act_dim, config.network)
-        self.normalizer = RunningNormalizer((obs_dim,), observation_bounds)
+        self.normalizer = RunningNormalizer((obs_dim,), observation_bounds, magnitudes=magnitudes)
         self.generator = torch.Generator().manual_seed(seed)
         self.algorithm = (
             PPO(self.model, config, self.generator)

@@ -135,6 +135,7 @@ def train_ours(run: Run, algo: str, envs: gym.vector.VectorEnv, args: argparse.N
         seed=args.seed,
         observation_bounds=agent_sim.observation_bounds,
         shaping=agent_sim.shaping,
+        magnitudes=agent_sim.magnitudes,
     )
     clock, next_check = Clock(), args.check_every
     done = False

@@ -79,6 +79,12 @@ def test_normalizer_bounds_then_normalises_and_round_trips():
     np.testing.assert_array_equal(copy(probe), normalizer(probe))
     with pytest.raises(ValueError, match="low <= high"):
         RunningNormalizer((1,), bounds=[(1.0, 0.0)])
+    speed = RunningNormalizer((2,), bounds=[(-np.inf, np.inf), (0.0, 0.0)], magnitudes=[(0, 1)])
+    speed.training = False
+    speed.mean[:] = 0.0
+    speed.var[:] = 1.0
+    np.testing.assert_allclose(speed(np.array([[3.0, -4.0]])), [[5.0, 0.0]], rtol=1e-6)
+    assert RunningNormalizer.from_tensors(speed.state_tensors()).magnitudes.tolist() == [[0, 1]]
     pinned = RunningNormalizer((1,), bounds=[(0.0, 0.0)])
     for value in (-3.0, 5.0, 1e6):
         assert pinned(np.array([[value]])).tolist() == [[0.0]]  # an ignored input
