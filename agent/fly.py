@@ -28,11 +28,10 @@ import zenoh
 from rich.console import Console
 
 from agent.policy import GaussianPolicy, load_policy
-from bridge.cli import add_bus_arguments, stop_on_signals
+from bridge.cli import add_bus_arguments, open_bus_session, stop_on_signals
 from bridge.client import RemoteEnv
 from bridge.protocol import (
     DEFAULT_PREFIX,
-    DEFAULT_ROUTER_ENDPOINT,
     AgentKeys,
     AgentStatus,
     AgentTarget,
@@ -42,7 +41,6 @@ from bridge.protocol import (
     decode,
     encode,
 )
-from bridge.session import LOOPBACK_ANY_PORT, open_session
 from recordings.recorder import add_record_argument, recording
 from sim.c172 import observation_from_telemetry
 
@@ -248,10 +246,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         policy = load_policy(args.policy)
-        session = open_session(
-            connect=args.connect or [DEFAULT_ROUTER_ENDPOINT],
-            listen=args.listen or [LOOPBACK_ANY_PORT],
-        )
+        session = open_bus_session(args)
     except ValueError as exc:
         console.print(f"[red]error:[/red] {exc}")
         return 2

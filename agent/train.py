@@ -31,10 +31,9 @@ from agent.plots import plot_training
 from agent.policy import load_file
 from agent.sims import parse_agent_sim
 from agent.trainer import CHECKPOINT_FORMAT, Trainer, make_config
-from bridge.cli import add_bus_arguments, stop_on_signals
+from bridge.cli import add_bus_arguments, open_bus_session, stop_on_signals
 from bridge.client import RemoteVectorEnv
-from bridge.protocol import DEFAULT_ROUTER_ENDPOINT, AgentKeys, TrainingMetrics, encode
-from bridge.session import LOOPBACK_ANY_PORT, open_session
+from bridge.protocol import AgentKeys, TrainingMetrics, encode
 from recordings.recorder import add_record_argument, recording
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -117,8 +116,7 @@ def parse_overrides(pairs: list[str]) -> dict[str, Any]:
 def build(args: argparse.Namespace, stack: contextlib.ExitStack) -> tuple[Trainer, Any]:
     """The trainer (new or resumed) and the open bus session."""
     agent_sim, variant = parse_agent_sim(args.sim)
-    connect = args.connect or [DEFAULT_ROUTER_ENDPOINT]
-    session = open_session(connect=connect, listen=args.listen or [LOOPBACK_ANY_PORT])
+    session = open_bus_session(args)
     stack.callback(session.close)
     checkpoint = args.run_dir / CHECKPOINT_NAME
     if args.resume:

@@ -9,6 +9,7 @@ import socket
 import threading
 from collections.abc import Callable
 
+import zenoh
 from rich.console import Console
 
 from bridge.protocol import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT, check_name
@@ -34,6 +35,14 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--prefix", default=DEFAULT_PREFIX, help=f"key prefix (default {DEFAULT_PREFIX})"
+    )
+
+
+def open_bus_session(args: argparse.Namespace) -> zenoh.Session:
+    """A peer session on the endpoints of :func:`add_bus_arguments`; ``ValueError`` if bad."""
+    return open_session(
+        connect=args.connect or [DEFAULT_ROUTER_ENDPOINT],
+        listen=args.listen or [LOOPBACK_ANY_PORT],
     )
 
 
@@ -134,10 +143,7 @@ def run_bridge(args: argparse.Namespace) -> int:
     try:
         spec, variant = parse_sim(args.sim)
         check_name("bridge name", name)
-        session = open_session(
-            connect=args.connect or [DEFAULT_ROUTER_ENDPOINT],
-            listen=args.listen or [LOOPBACK_ANY_PORT],
-        )
+        session = open_bus_session(args)
     except ValueError as exc:
         console.print(f"[red]error:[/red] {exc}")
         return 2

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import threading
 import time
 from pathlib import Path
@@ -17,9 +16,7 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from bridge.cli import add_bus_arguments
-from bridge.protocol import DEFAULT_ROUTER_ENDPOINT
-from bridge.session import LOOPBACK_ANY_PORT, open_session
+from bridge.cli import add_bus_arguments, open_bus_session, stop_on_signals
 from recordings.inspect import Inspection, RecoverReport, inspect_recording, recover
 from recordings.plot import plot_recording
 from recordings.reader import RecordingError
@@ -27,19 +24,11 @@ from recordings.recorder import Recorder, RecorderConfig, RecorderStats
 from recordings.replay import ReplayConfig, replay
 
 
-def _stop_on_signals() -> threading.Event:
+def _signalled() -> threading.Event:
     """An event set by SIGINT or SIGTERM (so the command can finish its file and exit)."""
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     return stop
-
-
-def _session(args: argparse.Namespace):
-    return open_session(
-        connect=args.connect or [DEFAULT_ROUTER_ENDPOINT],
-        listen=args.listen or [LOOPBACK_ANY_PORT],
-    )
 
 
 def _error(console: Console, message: object) -> int:
@@ -126,10 +115,10 @@ def run_record(args: argparse.Namespace) -> int:
         )
         if args.duration is not None and args.duration <= 0:
             raise ValueError(f"--duration must be positive, got {args.duration}")
-        session = _session(args)
+        session = open_bus_session(args)
     except ValueError as exc:
         return _error(console, exc)
-    stop = _stop_on_signals()
+    stop = _signalled()
     recorder = Recorder(session, path, config)
     try:
         recorder.start()
@@ -199,10 +188,10 @@ def run_replay(args: argparse.Namespace) -> int:
             wait_s=args.wait,
         )
         inspect_recording(args.file)  # a bad file fails here, before the bus is touched
-        session = _session(args)
+        session = open_bus_session(args)
     except (RecordingError, ValueError) as exc:
         return _error(console, exc)
-    stop = _stop_on_signals()
+    stop = _signalled()
     try:
         with console.status("replaying") as status:
             stats = replay(
