@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 
 import sim
-from agent.onpolicy import Shaping
+from agent.onpolicy import Shaping, info_flags
 
 # How a C172 policy sees the 11 observations (see agent.normalization). Altitude errors beyond
 # +-300 ft and heading errors beyond +-45 deg look like the seed task's largest initial offsets,
@@ -56,9 +56,7 @@ def c172_progress(previous: np.ndarray, current: np.ndarray, infos: dict[str, An
     altitude = (np.abs(previous[:, 9]) - np.abs(current[:, 9])) / C172_PROGRESS_ALTITUDE_FT
     heading = (np.abs(previous[:, 10]) - np.abs(current[:, 10])) / C172_PROGRESS_HEADING_DEG
     progress = np.minimum(altitude, C172_PROGRESS_CAP) + np.minimum(heading, C172_PROGRESS_CAP)
-    changed = np.asarray(infos.get("target_changed", False), dtype=bool) & np.asarray(
-        infos.get("_target_changed", True), dtype=bool
-    )
+    changed = info_flags(infos, "target_changed", len(progress))
     return np.where(changed, 0.0, progress)
 
 
