@@ -64,6 +64,14 @@ log = logging.getLogger(__name__)
 _JSON = zenoh.Encoding.APPLICATION_JSON
 
 
+def _given(request: Any, names: tuple[str, ...]) -> dict[str, float]:
+    """The fields of ``request`` among ``names`` that are set; at least one must be."""
+    given = {name: value for name in names if (value := getattr(request, name, None)) is not None}
+    if not given:
+        raise ProtocolError("invalid", f"give at least one of {list(names)}")
+    return given
+
+
 def _describe(values: dict[str, float]) -> str:
     return " ".join(f"{name}={value:g}" for name, value in values.items())
 
@@ -322,17 +330,9 @@ class Bridge:
         return GetReply(values=[{f: record[f] for f in fields} for record in records])
 
     def _set(self, request: SetPoseRequest, targets: list[int]) -> SetPoseReply:
-        pose = {
-            name: value
-            for name in self.spec.pose_fields
-            if (value := getattr(request, name, None)) is not None
-        }
-        if not pose:
-            raise ProtocolError("invalid", f"give at least one of {list(self.spec.pose_fields)}")
+        pose = _given(request, self.spec.pose_fields)
         with self._lock:
-            for i in targets:
-                if self._needs_reset[i]:
-                    raise ProtocolError("not_reset", f"instance {i} needs a reset")
+            self._check_started(targets)
             values = []
             for i in targets:
                 try:
@@ -345,17 +345,9 @@ class Bridge:
         return SetPoseReply(values=values)
 
     def _target(self, request: SetTargetRequest, targets: list[int]) -> SetTargetReply:
-        target = {
-            name: value
-            for name in self.spec.target_fields
-            if (value := getattr(request, name, None)) is not None
-        }
-        if not target:
-            raise ProtocolError("invalid", f"give at least one of {list(self.spec.target_fields)}")
+        target = _given(request, self.spec.target_fields)
         with self._lock:
-            for i in targets:
-                if self._needs_reset[i]:
-                    raise ProtocolError("not_reset", f"instance {i} needs a reset")
+            self._check_started(targets)
             commanded = []
             for i in targets:
                 try:
@@ -365,6 +357,11 @@ class Bridge:
                 self._publish_event(i, "target_change", _describe(now))
                 commanded.append(now)
         return SetTargetReply(targets=commanded)
+
+    def _check_started(self, targets: list[int]) -> None:
+        for i in targets:
+            if self._needs_reset[i]:
+                raise ProtocolError("not_reset", f"instance {i} needs a reset")
 
     # -- the instances --------------------------------------------------------------------------
 
