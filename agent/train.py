@@ -28,9 +28,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from agent.plots import plot_training
-from agent.policy import load_file
 from agent.sims import parse_agent_sim
-from agent.trainer import CHECKPOINT_FORMAT, Trainer, make_config
+from agent.trainer import Trainer, load_checkpoint, make_config
 from bridge.cli import add_bus_arguments, open_bus_session, stop_on_signals
 from bridge.client import RemoteVectorEnv
 from bridge.protocol import AgentKeys, TrainingMetrics, encode
@@ -122,7 +121,8 @@ def build(args: argparse.Namespace, stack: contextlib.ExitStack) -> tuple[Traine
     if args.resume:
         if not checkpoint.is_file():
             raise ValueError(f"--resume: no checkpoint at {checkpoint}")
-        num_envs = load_file(checkpoint, CHECKPOINT_FORMAT)["config"]["num_envs"]
+        state = load_checkpoint(checkpoint)
+        num_envs = state["config"]["num_envs"]
     else:
         overrides = parse_overrides(args.set)
         if args.num_envs is not None:
@@ -137,7 +137,7 @@ def build(args: argparse.Namespace, stack: contextlib.ExitStack) -> tuple[Traine
         envs = agent_sim.make_envs(variant, num_envs)
     stack.callback(envs.close)
     if args.resume:
-        return Trainer.from_checkpoint(checkpoint, envs, agent_sim.shaping), session
+        return Trainer.from_state(state, envs, agent_sim.shaping), session
     trainer = Trainer(
         envs,
         args.algo,

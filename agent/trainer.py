@@ -34,6 +34,11 @@ CHECKPOINT_FORMAT = "skybridge-checkpoint/1"
 CONFIGS: dict[str, type[OnPolicyConfig]] = {"a2c": A2CConfig, "ppo": PPOConfig}
 
 
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """A checkpoint file's state; ``ValueError`` for a missing file or anything else."""
+    return load_file(path, CHECKPOINT_FORMAT)
+
+
 def make_config(algo: str, **overrides: Any) -> OnPolicyConfig:
     """The default config of ``algo`` (``"a2c"`` or ``"ppo"``) with ``overrides``."""
     if algo not in CONFIGS:
@@ -157,7 +162,13 @@ class Trainer:
         cls, path: str | Path, envs: gym.vector.VectorEnv, shaping: Shaping | None = None
     ) -> Trainer:
         """Rebuild a trainer from :meth:`save_checkpoint`'s file, to train on ``envs``."""
-        state = load_file(path, CHECKPOINT_FORMAT)
+        return cls.from_state(load_checkpoint(path), envs, shaping)
+
+    @classmethod
+    def from_state(
+        cls, state: dict[str, Any], envs: gym.vector.VectorEnv, shaping: Shaping | None = None
+    ) -> Trainer:
+        """Rebuild a trainer from a loaded checkpoint (:func:`load_checkpoint`)."""
         config = make_config(state["algo"], **state["config"])
         trainer = cls(envs, state["algo"], config, state["seed"], shaping=shaping)
         trainer.model.load_state_dict(state["model"])
