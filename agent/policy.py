@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -110,8 +111,9 @@ def atomic_save(state: dict[str, Any], path: str | Path) -> Path:
     return path
 
 
-def load_file(path: str | Path, expected_format: str) -> dict[str, Any]:
-    """Load a Skybridge torch file safely; raise ``ValueError`` for anything else."""
+def load_file(path: str | Path, expected_format: str | tuple[str, ...]) -> dict[str, Any]:
+    """Load a Skybridge torch file of ``expected_format`` (one or several) safely; raise
+    ``ValueError`` for anything else."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: no such file")
@@ -119,15 +121,14 @@ def load_file(path: str | Path, expected_format: str) -> dict[str, Any]:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
         raise ValueError(f"{path}: not a readable Skybridge file ({exc})") from None
-    if not isinstance(state, dict) or state.get("format") != expected_format:
+    formats = (expected_format,) if isinstance(expected_format, str) else expected_format
+    if not isinstance(state, dict) or state.get("format") not in formats:
         found = state.get("format") if isinstance(state, dict) else type(state).__name__
-        raise ValueError(f"{path}: expected a {expected_format} file, found {found!r}")
+        raise ValueError(f"{path}: expected a {' or '.join(formats)} file, found {found!r}")
     return state
 
 
-def load_policy(path: str | Path) -> GaussianPolicy:
-    """Load a policy file written by :func:`save_policy` (or by ``skybridge agent train``)."""
-    state = load_file(path, POLICY_FORMAT)
+def _load_gaussian(state: dict[str, Any]) -> GaussianPolicy:
     network = NetworkConfig(**{**state["network"], "hidden": tuple(state["network"]["hidden"])})
     actor = GaussianActor(state["obs_dim"], state["act_dim"], network)
     actor.load_state_dict(state["actor"])
@@ -135,3 +136,17 @@ def load_policy(path: str | Path) -> GaussianPolicy:
     return GaussianPolicy(
         actor, normalizer, state["low"].numpy(), state["high"].numpy(), state["metadata"]
     )
+
+
+# Each kind of policy file, by its format string: how to build the object that acts from the
+# loaded state. A new kind of policy adds its format here.
+POLICY_LOADERS: dict[str, Callable[[dict[str, Any]], Any]] = {
+    POLICY_FORMAT: _load_gaussian,
+}
+
+
+def load_policy(path: str | Path) -> Any:
+    """Load any Skybridge policy file (written by ``skybridge agent train --export`` or a
+    trainer's ``save_policy``); the result has ``act(obs, deterministic=True)``."""
+    state = load_file(path, tuple(POLICY_LOADERS))
+    return POLICY_LOADERS[state["format"]](state)
