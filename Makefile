@@ -27,13 +27,14 @@ bench: $(STAMP)
 	$(BIN)/python bench/recorder.py
 	$(BIN)/python bench/train_c172.py
 
-# The shipped policy: PPO, seed 0, on the seed task in one-minute episodes (deterministic:
-# the same command writes the same file).
+# The shipped policy: PPO, seed 0, behind the reference governor, on three target steps in
+# four-minute episodes from the seed task's start (deterministic: the same command writes the
+# same file).
 POLICY_RUN ?= runs/policy-c172
 POLICY_OUT ?= agent/policies/c172.pt
-POLICY_STEPS ?= 400000
+POLICY_STEPS ?= 600000
 policy: $(STAMP)
-	$(BIN)/skybridge agent train --sim c172:hold-short --algo ppo --seed 0 --quiet \
+	$(BIN)/skybridge agent train --sim c172 --algo ppo --seed 0 --quiet \
 		--steps $(POLICY_STEPS) --run-dir $(POLICY_RUN) --export $(POLICY_OUT)
 
 # The CPU build of PyTorch goes in first, pinned: an unpinned torch would pull a CUDA build.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 from pathlib import Path
 
@@ -17,6 +18,10 @@ from agent.evaluation import (
     render_table,
 )
 from agent.policy import load_policy
+from bridge.embedded import embedded_router
+from bridge.protocol import DEFAULT_ROUTER_ENDPOINT
+from bridge.session import open_session
+from recordings.recorder import recording
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -41,6 +46,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     parser.add_argument("--json", action="store_true", help="print every figure as JSON")
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    parser.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="record every evaluation flight into this MCAP file: the episodes are then flown "
+        "through the bus (bridges hosted by the workers, an embedded router on --router)",
+    )
+    parser.add_argument(
+        "--router",
+        default=DEFAULT_ROUTER_ENDPOINT,
+        metavar="ENDPOINT",
+        help="with --record: where the embedded router listens, or the router to join if one "
+        f"is there (default {DEFAULT_ROUTER_ENDPOINT})",
+    )
     parser.set_defaults(handler=run)
 
 
@@ -54,15 +74,24 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         errors.print(f"[red]error:[/red] {exc}")
         return 2
-    suite = evaluate_suite(
-        {policy.name: PolicySpec("file", str(args.policy)), "pid": PID_BASELINE},
-        scenarios=[SCENARIOS[name] for name in args.scenarios],
-        episodes=args.episodes,
-        first_seed=args.first_seed,
-        workers=args.workers,
-        loader=load_policy,
-        progress=not args.json,
-    )
+    with contextlib.ExitStack() as stack:
+        router = None
+        if args.record is not None:
+            stack.enter_context(embedded_router(args.router))
+            session = open_session(connect=[args.router])
+            stack.callback(session.close)
+            stack.enter_context(recording(session, args.record))
+            router = args.router
+        suite = evaluate_suite(
+            {policy.name: PolicySpec("file", str(args.policy)), "pid": PID_BASELINE},
+            scenarios=[SCENARIOS[name] for name in args.scenarios],
+            episodes=args.episodes,
+            first_seed=args.first_seed,
+            workers=args.workers,
+            loader=load_policy,
+            progress=not args.json,
+            router=router,
+        )
     report = suite.to_json()
     report["acceptance"] = acceptance(suite, policy.name)
     if args.out is not None:
@@ -72,6 +101,8 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(report))
         return 0
     console.print(render_table(suite))
+    if args.record is not None:
+        console.print(f"recording: [bold]{args.record}[/bold] (skybridge inspect / plot it)")
     failed = [name for name, ok in report["acceptance"].items() if not ok]
     console.print(
         "acceptance: all met" if not failed else f"acceptance: not met: {', '.join(failed)}"

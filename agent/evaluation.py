@@ -77,6 +77,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import multiprocessing
+import re
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import ExitStack, contextmanager
@@ -84,13 +85,20 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any, Literal
 
+import gymnasium as gym
 import numpy as np
 from rich.progress import Progress
 from rich.table import Table
 
+from bridge.client import RemoteEnv
+from bridge.protocol import DEFAULT_PREFIX
+from bridge.server import Bridge
+from bridge.session import open_session
+from bridge.sims import SIMS
 from sim.baseline import PIDAutopilot
 from sim.c172 import C172Env
 from sim.flight import FlightLog, Policy, fly_episode
+from sim.tasks import make_task
 
 PolicyLoader = Callable[[str], Policy]
 HEADING_TIGHT_DEG = 5.0
@@ -374,6 +382,7 @@ class _Chunk:
     scenario: Scenario
     seeds: tuple[int, ...]
     loader: PolicyLoader | None
+    router: str | None = None
 
 
 def load(spec: PolicySpec, agent_hz: float, loader: PolicyLoader | None = None) -> Policy:
@@ -389,25 +398,52 @@ def _check_loadable(spec: PolicySpec, loader: PolicyLoader | None) -> None:
 
 def _fly_chunk(chunk: _Chunk) -> list[EpisodeFigures]:
     """Fly a chunk's episodes (the worker's job) and return their figures in seed order."""
-    first = chunk.scenario.make_env()
-    policy = load(chunk.spec, first.task.agent_hz, chunk.loader)
+    task = make_task(chunk.scenario.task, **chunk.scenario.overrides)
+    policy = load(chunk.spec, task.agent_hz, chunk.loader)
     batched = bool(getattr(policy, "batched", False))
-    envs = [first, *(chunk.scenario.make_env() for _ in chunk.seeds[1:])] if batched else [first]
-    try:
+    options = dict(chunk.scenario.overrides) or None
+    with ExitStack() as stack:
+        envs = _chunk_envs(chunk, len(chunk.seeds) if batched else 1, stack)
         if batched:
-            logs = fly_batch(envs, policy, chunk.seeds)
+            logs = fly_batch(envs, policy, chunk.seeds, task.agent_hz, options)
         else:
-            logs = [fly_episode(first, policy, s, first.task.agent_hz) for s in chunk.seeds]
-    finally:
-        for env in envs:
-            env.close()
-    from_start = first.task.target_steps.count == 0
+            logs = [fly_episode(envs[0], policy, s, task.agent_hz, options) for s in chunk.seeds]
+    from_start = task.target_steps.count == 0
     return [episode_figures(log, s, from_start) for log, s in zip(logs, chunk.seeds, strict=True)]
 
 
-def fly_batch(envs: Sequence[C172Env], policy: Policy, seeds: Sequence[int]) -> list[FlightLog]:
-    """Fly one episode per env, env ``i`` reset with ``seeds[i]``, in lockstep: one
-    ``policy.act`` call per step on the ``(N, 11)`` batch of every env's latest observation.
+def _chunk_envs(chunk: _Chunk, count: int, stack: ExitStack) -> list[gym.Env]:
+    """``count`` envs flying the chunk's scenario: local ones, or with a ``router``, the
+    instances of a bridge hosted here and flown through the bus (so that a recorder on that
+    bus sees every evaluation flight), whose resets then apply the scenario's overrides."""
+    if chunk.router is None:
+        envs = [chunk.scenario.make_env() for _ in range(count)]
+        for env in envs:
+            stack.callback(env.close)
+        return envs
+    session = open_session(connect=[chunk.router])
+    stack.callback(session.close)
+    name = re.sub(r"[^A-Za-z0-9_.-]", "_", f"eval-{chunk.scenario.name}-{chunk.policy}")
+    name = f"{name[:50]}-{chunk.seeds[0]}"
+    bridge = Bridge(session, SIMS["c172"], chunk.scenario.task, count, name, DEFAULT_PREFIX)
+    bridge.start()
+    stack.callback(bridge.close)
+    envs = [RemoteEnv("c172", name, i, session=session) for i in range(count)]
+    for env in envs:
+        stack.callback(env.close)
+    return envs
+
+
+def fly_batch(
+    envs: Sequence[gym.Env],
+    policy: Policy,
+    seeds: Sequence[int],
+    agent_hz: float,
+    options: dict[str, Any] | None = None,
+) -> list[FlightLog]:
+    """Fly one episode per env (C172 envs, local or bridged, stepping at ``agent_hz``), env
+    ``i`` reset with ``seeds[i]`` and ``options``, in lockstep: one ``policy.act`` call per
+    step on the ``(N, 11)`` batch of every env's latest observation.
 
     The batch keeps its shape to the end (an ended episode's row stays, its action unused): a
     policy's numerics may depend on the batch size (e.g. torch's matrix kernels), never on how
@@ -415,8 +451,10 @@ def fly_batch(envs: Sequence[C172Env], policy: Policy, seeds: Sequence[int]) -> 
     """
     if hasattr(policy, "reset"):
         policy.reset()
-    logs = [FlightLog(agent_hz=env.task.agent_hz) for env in envs]
-    obs = np.stack([env.reset(seed=seed)[0] for env, seed in zip(envs, seeds, strict=True)])
+    logs = [FlightLog(agent_hz=agent_hz) for _ in envs]
+    obs = np.stack(
+        [env.reset(seed=seed, options=options)[0] for env, seed in zip(envs, seeds, strict=True)]
+    )
     flying = np.ones(len(envs), dtype=bool)
     while flying.any():
         actions = np.array(policy.act(obs.copy(), deterministic=True), dtype=np.float32)
@@ -433,6 +471,7 @@ def _chunks(
     seeds: Sequence[int],
     workers: int,
     loader: PolicyLoader | None,
+    router: str | None = None,
 ) -> list[_Chunk]:
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
@@ -442,7 +481,7 @@ def _chunks(
         _check_loadable(spec, loader)
     parts = math.ceil(len(seeds) / _CHUNK_EPISODES)
     return [
-        _Chunk(name, spec, scenario, tuple(int(s) for s in part), loader)
+        _Chunk(name, spec, scenario, tuple(int(s) for s in part), loader, router)
         for scenario in scenarios
         for name, spec in specs.items()
         for part in np.array_split(np.asarray(seeds), parts)
@@ -484,6 +523,7 @@ def evaluate(
     workers: int = 2,
     loader: PolicyLoader | None = None,
     progress: bool = False,
+    router: str | None = None,
 ) -> ScenarioResult:
     """Fly ``policy_spec`` in ``scenario`` once per seed.
 
@@ -495,8 +535,12 @@ def evaluate(
         loader: ``path -> policy`` for ``"file"`` specs, e.g. ``agent.load_policy``; it must
             pickle (a module-level function) when ``workers > 1``.
         progress: show a rich progress bar.
+        router: fly through the bus of the router at this endpoint instead of in local envs:
+            each chunk hosts a bridge of its own (named ``eval-<scenario>-<policy>-<seed>``)
+            and flies its instances, so a recorder on that bus records every flight. The
+            figures are the same either way.
     """
-    chunks = _chunks({"policy": policy_spec}, [scenario], seeds, workers, loader)
+    chunks = _chunks({"policy": policy_spec}, [scenario], seeds, workers, loader, router)
     return ScenarioResult(
         scenario.name, tuple(_fly_all(chunks, workers, progress)[(scenario.name, "policy")])
     )
@@ -510,6 +554,7 @@ def evaluate_suite(
     workers: int = 2,
     loader: PolicyLoader | None = None,
     progress: bool = False,
+    router: str | None = None,
 ) -> SuiteResult:
     """Fly every policy in every scenario over seeds ``first_seed .. first_seed + episodes - 1``.
 
@@ -518,11 +563,13 @@ def evaluate_suite(
         scenarios: the scenarios, in table order (default: S1, S2, S3).
         episodes: episodes per policy and scenario.
         first_seed: the first episode's seed.
-        workers, loader, progress: as for :func:`evaluate`; one pool serves the whole suite.
+        workers, loader, progress, router: as for :func:`evaluate`; one pool serves the whole
+            suite.
     """
     scenarios = tuple(scenarios)
     seeds = tuple(range(first_seed, first_seed + episodes))
-    flown = _fly_all(_chunks(policy_specs, scenarios, seeds, workers, loader), workers, progress)
+    chunks = _chunks(policy_specs, scenarios, seeds, workers, loader, router)
+    flown = _fly_all(chunks, workers, progress)
     return SuiteResult(
         seeds=seeds,
         scenarios=scenarios,

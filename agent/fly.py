@@ -27,7 +27,7 @@ import numpy as np
 import zenoh
 from rich.console import Console
 
-from agent.policy import GaussianPolicy, load_policy
+from agent.policy import load_policy
 from bridge.cli import add_bus_arguments, open_bus_session, stop_on_signals
 from bridge.client import RemoteEnv
 from bridge.protocol import (
@@ -43,6 +43,7 @@ from bridge.protocol import (
 )
 from recordings.recorder import add_record_argument, recording
 from sim.c172 import observation_from_telemetry
+from sim.flight import Policy
 
 STATUS_HZ = 5.0
 # (obs, action, reward, terminated, truncated, info) of one step: FlightLog.record fits.
@@ -55,7 +56,7 @@ class Autopilot:
     def __init__(
         self,
         session: zenoh.Session,
-        policy: GaussianPolicy,
+        policy: Policy,
         bridge: str | None = None,
         instance: int = 0,
         name: str = "autopilot",
@@ -103,6 +104,16 @@ class Autopilot:
                 self.rejected_targets += 1
         return applied
 
+    def _reset(
+        self, seed: int | None, options: dict[str, Any] | None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset the aircraft and the policy (a governed policy restarts its reference)."""
+        if hasattr(self.policy, "reset"):
+            self.policy.reset()
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.episode, self.step = self.episode + 1, 0
+        return obs, info
+
     def fly_lockstep(
         self,
         max_steps: int | None,
@@ -116,8 +127,7 @@ class Autopilot:
         multiple of real time (0: flat out); ``on_step`` sees every step. Returns the steps
         flown."""
         period = 0.0 if pace == 0 else 1.0 / (self.env.bridge_info.agent_hz * pace)
-        obs, info = self.env.reset(seed=seed, options=options)
-        self.episode, self.step = self.episode + 1, 0
+        obs, info = self._reset(seed, options)
         started, flown = time.monotonic(), 0
         while not self.stop.is_set() and (max_steps is None or flown < max_steps):
             retargeted = self._apply_targets()
@@ -129,9 +139,7 @@ class Autopilot:
             if on_step is not None:
                 on_step(obs, action, reward, terminated, truncated, info)
             if (terminated or truncated) and (max_steps is None or flown < max_steps):
-                next_seed = None if seed is None else seed + self.episode
-                obs, info = self.env.reset(seed=next_seed, options=options)
-                self.episode, self.step = self.episode + 1, 0
+                obs, info = self._reset(None if seed is None else seed + self.episode, options)
             delay = started + flown * period - time.monotonic()
             if delay > 0:
                 self.stop.wait(delay)
@@ -162,11 +170,13 @@ class Autopilot:
                     state = states.get(timeout=0.2)
                 except queue.Empty:
                     continue
+                if state.episode != self.episode and hasattr(self.policy, "reset"):
+                    self.policy.reset()  # the bridge started a new episode
+                self.episode, self.step = state.episode, state.step
                 obs = observation_from_telemetry(state.telemetry)
                 action = self.policy.act(obs)
                 control.put(encode(Control(action=[float(a) for a in action])))
                 sent += 1
-                self.episode, self.step = state.episode, state.step
                 info = {
                     "target_heading_deg": state.telemetry["target_heading_deg"],
                     "target_altitude_ft": state.telemetry["target_altitude_ft"],

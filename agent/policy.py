@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from agent.governor import GovernedPolicy, GovernorConfig
 from agent.networks import GaussianActor, NetworkConfig
 from agent.normalization import RunningNormalizer
 
@@ -133,9 +134,16 @@ def _load_gaussian(state: dict[str, Any]) -> GaussianPolicy:
     actor = GaussianActor(state["obs_dim"], state["act_dim"], network)
     actor.load_state_dict(state["actor"])
     normalizer = RunningNormalizer.from_tensors(state["normalizer"])
-    return GaussianPolicy(
+    policy = GaussianPolicy(
         actor, normalizer, state["low"].numpy(), state["high"].numpy(), state["metadata"]
     )
+    governor = state["metadata"].get("governor")
+    if governor is None:
+        return policy
+    try:
+        return GovernedPolicy(policy, GovernorConfig(**governor))
+    except TypeError as exc:  # a setting this version does not know
+        raise ValueError(f"the policy's governor settings {governor} are invalid: {exc}") from None
 
 
 # Each kind of policy file, by its format string: how to build the object that acts from the

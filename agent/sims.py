@@ -12,6 +12,7 @@ import gymnasium as gym
 import numpy as np
 
 import sim
+from agent.governor import GovernorConfig
 from agent.onpolicy import Shaping, info_flags
 
 # How a C172 policy sees the 11 observations (see agent.normalization). Altitude errors beyond
@@ -60,6 +61,27 @@ def c172_progress(previous: np.ndarray, current: np.ndarray, infos: dict[str, An
     return np.where(changed, 0.0, progress)
 
 
+def c172_slow_flight(obs: np.ndarray) -> np.ndarray:
+    """A penalty that grows from 0 at :data:`C172_MIN_GROUND_SPEED_FPS` to
+    :data:`C172_SLOW_PENALTY` a step 30 ft/s below it.
+
+    Neither the env's reward nor the progress term says anything about speed, and without this a
+    policy settles into slow flight (55 kt, 12 deg nose up): it holds altitude there, but has no
+    energy left to climb and mushes towards a stall on the next climb command.
+    """
+    ground_speed = np.hypot(obs[:, 6], obs[:, 7])
+    deficit = (C172_MIN_GROUND_SPEED_FPS - ground_speed) / 30.0
+    return C172_SLOW_PENALTY * np.clip(deficit, 0.0, 1.0)
+
+
+def c172_shaping(previous: np.ndarray, current: np.ndarray, infos: dict[str, Any]) -> np.ndarray:
+    """The C172's training-only reward terms: progress towards the target, less slow flight."""
+    return c172_progress(previous, current, infos) - c172_slow_flight(current)
+
+
+C172_MIN_GROUND_SPEED_FPS = 130.0  # 77 kt, above the best-rate-of-climb speed
+C172_SLOW_PENALTY = 0.1
+
 # A 500 ft/min climb (0.83 ft a step at 10 Hz) and a standard-rate turn (0.3 deg a step) each
 # earn the cap, 0.02 a step.
 C172_PROGRESS_ALTITUDE_FT = 0.833 / 0.02
@@ -77,6 +99,8 @@ class AgentSim:
     observation_bounds: tuple[tuple[float, float], ...] | None = None
     magnitudes: tuple[tuple[int, int], ...] = ()
     shaping: Shaping | None = None
+    # Policies fly behind this governor, in training and after (saved with the policy).
+    governor: GovernorConfig | None = None
 
 
 def _c172_envs(variant: str, num_envs: int) -> gym.vector.VectorEnv:
@@ -86,11 +110,12 @@ def _c172_envs(variant: str, num_envs: int) -> gym.vector.VectorEnv:
 AGENT_SIMS: dict[str, AgentSim] = {
     "c172": AgentSim(
         name="c172",
-        train_variant="hold-short",
+        train_variant="steps-short",
         make_envs=_c172_envs,
         observation_bounds=C172_OBSERVATION_BOUNDS,
         magnitudes=C172_MAGNITUDES,
-        shaping=c172_progress,
+        shaping=c172_shaping,
+        governor=GovernorConfig(),
     ),
 }
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import threading
 import time
@@ -27,6 +28,7 @@ import torch
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from agent.governor import GovernedVectorEnv
 from agent.plots import plot_training
 from agent.sims import parse_agent_sim
 from agent.trainer import Trainer, load_checkpoint, make_config
@@ -135,6 +137,8 @@ def build(args: argparse.Namespace, stack: contextlib.ExitStack) -> tuple[Traine
         )
     else:
         envs = agent_sim.make_envs(variant, num_envs)
+    if agent_sim.governor is not None:
+        envs = GovernedVectorEnv(envs, agent_sim.governor)
     stack.callback(envs.close)
     if args.resume:
         return Trainer.from_state(state, envs, agent_sim.shaping), session
@@ -201,10 +205,12 @@ def run(args: argparse.Namespace) -> int:
 
             trainer.train(args.steps, on_update, should_stop=stop.is_set)
         trainer.save_checkpoint(checkpoint)
-        name = f"{args.sim}-{trainer.algo}"
-        policy = trainer.save_policy(args.run_dir / POLICY_NAME, name=name)
+        metadata = {"name": f"{args.sim}-{trainer.algo}"}
+        if isinstance(trainer.envs, GovernedVectorEnv):
+            metadata["governor"] = dataclasses.asdict(trainer.envs.governor.config)
+        policy = trainer.save_policy(args.run_dir / POLICY_NAME, **metadata)
         if args.export is not None:
-            trainer.save_policy(args.export, name=name)
+            trainer.save_policy(args.export, **metadata)
         (args.run_dir / "history.json").write_text(json.dumps(trainer.history))
         curves = plot_training(
             trainer.history, args.run_dir / "curves.png", f"{trainer.algo} on {args.sim}"

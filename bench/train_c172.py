@@ -39,7 +39,7 @@ from rich.table import Table
 import sim
 from agent.evaluation import SCENARIOS, PolicySpec, evaluate, evaluate_suite, render_table
 from agent.policy import load_policy
-from agent.sims import AGENT_SIMS
+from agent.sims import AGENT_SIMS, c172_progress
 from agent.trainer import Trainer, make_config
 from bridge.client import RemoteVectorEnv
 from bridge.session import open_session
@@ -134,7 +134,7 @@ def train_ours(run: Run, algo: str, envs: gym.vector.VectorEnv, args: argparse.N
         make_config(algo, num_envs=NUM_ENVS),
         seed=args.seed,
         observation_bounds=agent_sim.observation_bounds,
-        shaping=agent_sim.shaping,
+        shaping=c172_progress,  # the seed task's criterion: no governor, no target steps
         magnitudes=agent_sim.magnitudes,
     )
     clock, next_check = Clock(), args.check_every

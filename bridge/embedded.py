@@ -8,8 +8,6 @@ import contextlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-import zenoh
-
 from bridge.protocol import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT
 from bridge.server import Bridge
 from bridge.session import open_session
@@ -26,6 +24,21 @@ class Stack:
 
 
 @contextlib.contextmanager
+def embedded_router(router: str = DEFAULT_ROUTER_ENDPOINT) -> Iterator[bool]:
+    """Run a router listening on ``router`` for as long as the context lasts, or, if the
+    endpoint is taken, assume a router is there to join. Yields whether it runs one."""
+    try:
+        router_session = open_session("router", connect=[], listen=[router])
+    except ValueError:  # the endpoint is taken: assume a router is there and join it
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        router_session.close()
+
+
+@contextlib.contextmanager
 def embedded_stack(
     sim: str = "c172",
     count: int = 1,
@@ -37,15 +50,10 @@ def embedded_stack(
     """Run a router on ``router`` (or join the one there) and a bridge of ``count`` x ``sim``."""
     spec, variant = parse_sim(sim)
     with contextlib.ExitStack() as stack:
-        router_session: zenoh.Session | None
-        try:
-            router_session = open_session("router", connect=[], listen=[router])
-            stack.callback(router_session.close)
-        except ValueError:  # the endpoint is taken: assume a router is there and join it
-            router_session = None
+        embedded = stack.enter_context(embedded_router(router))
         session = open_session(connect=[router])
         stack.callback(session.close)
         bridge = Bridge(session, spec, variant, count, name, prefix, speed)
         bridge.start()
         stack.callback(bridge.close)
-        yield Stack(connect=router, bridge=bridge, embedded_router=router_session is not None)
+        yield Stack(connect=router, bridge=bridge, embedded_router=embedded)

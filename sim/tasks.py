@@ -256,6 +256,10 @@ TASKS: dict[str, C172Task] = {
     ),
     # The seed task in one-minute episodes: more starts per step of experience, for learning.
     "hold-short": C172Task(initial=_SEED_TASK_START, episode_s=60.0),
+    # Three target steps in four-minute episodes from the seed task's start, for learning.
+    "steps-short": C172Task(
+        initial=_SEED_TASK_START, target_steps=TargetSteps(count=3), episode_s=240.0
+    ),
 }
 
 

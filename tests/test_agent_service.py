@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import queue
+import re
 import signal
 import subprocess
 import sys
@@ -15,13 +16,16 @@ from pathlib import Path
 import pytest
 
 from agent.fly import Autopilot
+from agent.governor import GovernedPolicy
 from agent.policy import load_file, load_policy
+from agent.sims import AGENT_SIMS
 from agent.trainer import CHECKPOINT_FORMAT
 from bridge.client import RemoteEnv
 from bridge.protocol import AgentKeys, AgentStatus, AgentTarget, TrainingMetrics, decode, encode
 from bridge.session import open_session
+from recordings.reader import iter_messages, open_recording
 from sim.tasks import wrap_degrees
-from tests.bus import wait_until
+from tests.bus import free_endpoint, wait_until
 
 SHIPPED_POLICY = Path(__file__).parents[1] / "agent" / "policies" / "c172.pt"
 
@@ -264,4 +268,35 @@ def test_the_documented_policy_command_runs_in_short_form(tmp_path):
     assert result.returncode == 0, result.stdout + result.stderr
     policy = load_policy(out)
     assert policy.metadata["global_step"] == 2048
-    assert policy.name == "c172:hold-short-ppo"
+    assert policy.name == "c172-ppo"
+    # The policy flies behind the governor it was trained with.
+    assert isinstance(policy, GovernedPolicy)
+    assert policy.governor.config == AGENT_SIMS["c172"].governor
+
+
+def test_eval_record_flies_every_episode_through_the_bus_into_one_mcap(tmp_path):
+    recording = tmp_path / "eval.mcap"
+    result = subprocess.run(
+        skybridge(
+            "agent", "eval", "--policy", str(SHIPPED_POLICY), "--episodes", "2",
+            "--scenarios", "S1", "--workers", "1", "--json", "--record", str(recording),
+            "--router", free_endpoint(),
+        ),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    with open_recording(recording) as reader:
+        messages = [(channel.topic, json.loads(message.data)) for _, channel, message in
+                    iter_messages(reader)]  # fmt: skip
+    ends: dict[str, int] = {}
+    for topic, message in messages:
+        if topic.endswith("/event") and message["kind"] == "episode_end":
+            bridge = topic.split("/")[2]
+            ends[bridge] = ends.get(bridge, 0) + 1
+    # Each policy flew its two S1 episodes on a bridge of its own, and each ended on the bus.
+    policy = re.sub(r"[^A-Za-z0-9_.-]", "_", load_policy(SHIPPED_POLICY).name)
+    assert ends == {"eval-S1-pid-0": 2, f"eval-S1-{policy}-0": 2}
+    assert set(report["scenarios"]["S1"]["policies"]) == {load_policy(SHIPPED_POLICY).name, "pid"}

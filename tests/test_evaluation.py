@@ -202,3 +202,11 @@ def test_an_episode_that_ends_before_its_first_target_change_has_no_responses():
     figures = episode_figures(log, seed=0, from_start=False)
     assert figures.responses == ()
     assert figures.crashed
+
+
+def test_flying_through_the_bus_gives_the_same_figures_as_local_envs(router_endpoint):
+    specs = {"linear": PolicySpec("file", "batched"), "pid": PID_BASELINE}
+    args = dict(scenarios=[S2_SHORT], episodes=2, workers=1, loader=load_linear)
+    bussed = evaluate_suite(specs, router=router_endpoint, **args)
+    assert bussed.to_json() == evaluate_suite(specs, **args).to_json()
+    assert bussed.results["S2"]["pid"].figures.responses == 4  # the overrides reached the bridge
