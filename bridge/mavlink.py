@@ -231,6 +231,7 @@ class MavlinkAdapter:
         self._agents: dict[tuple[str, int], tuple[AgentStatus, float]] = {}
         self._live_agents: set[str] = set()
         self._inbox: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
+        self._after_ack: list[Callable[[], None]] = []  # what a command sends once acknowledged
         self.counts = {"commands": 0, "accepted": 0, "denied": 0, "unsupported": 0, "bad": 0}
         self.stop = threading.Event()
         self._started = time.monotonic()
@@ -509,6 +510,9 @@ class MavlinkAdapter:
         self._as(vehicle).command_ack_send(
             command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
         )
+        after, self._after_ack = self._after_ack, []
+        for send in after:
+            send()
 
     # -- receiving ------------------------------------------------------------------------------
 
@@ -551,7 +555,7 @@ class MavlinkAdapter:
             reason = self._altitude_target(vehicle, p[6], amsl, target)
         elif command == mav.MAV_CMD_DO_REPOSITION:
             if math.isfinite(p[4]) or math.isfinite(p[5]):
-                reason = "reposition flies altitude and yaw only, give NaN lat/lon"
+                reason = "reposition: altitude and yaw only, NaN lat/lon"
             if reason is None and math.isfinite(p[3]):
                 reason = self.envelope.check_heading(p[3] % 360.0)
                 target["heading_deg"] = p[3] % 360.0
@@ -564,14 +568,16 @@ class MavlinkAdapter:
             reason = self.envelope.check_heading(p[1])
             target["heading_deg"] = p[1] % 360.0
         elif command in (mav.MAV_CMD_DO_CHANGE_SPEED, mav.MAV_CMD_GUIDED_CHANGE_SPEED):
-            reason = "the policy flies heading and altitude; airspeed is not a target"
+            reason = "airspeed is not a target the policy flies"
         else:
             self._ack(vehicle, msg, command, self._other_command(vehicle, command, p))
             return
         if reason is None:
             reason = self._retarget(vehicle, target)
         if reason is not None:
-            self._statustext(vehicle, mav.MAV_SEVERITY_WARNING, f"denied: {reason}")
+            self._after_ack.append(
+                lambda: self._statustext(vehicle, mav.MAV_SEVERITY_WARNING, reason)
+            )
             self._ack(vehicle, msg, command, mav.MAV_RESULT_DENIED)
         else:
             self._ack(vehicle, msg, command, mav.MAV_RESULT_ACCEPTED)
@@ -586,7 +592,7 @@ class MavlinkAdapter:
         elif frame in _AMSL_FRAMES:
             altitude_ft = altitude_m / FT
         else:
-            return f"altitude frame {frame} not supported (use 0 AMSL or 3 relative)"
+            return f"altitude frame {frame}: use 0 (AMSL) or 3 (relative)"
         target["altitude_ft"] = altitude_ft
         return self.envelope.check_altitude(altitude_ft)
 
@@ -616,7 +622,7 @@ class MavlinkAdapter:
             if interval is None:
                 return mav.MAV_RESULT_UNSUPPORTED
             us = -1 if interval <= 0 else round(interval * 1e6)
-            self._as(vehicle).message_interval_send(int(p[0]), us)
+            self._after_ack.append(lambda: self._as(vehicle).message_interval_send(int(p[0]), us))
             return mav.MAV_RESULT_ACCEPTED
         if command == mav.MAV_CMD_REQUEST_MESSAGE:
             return self._request(vehicle, int(p[0]))
@@ -627,9 +633,11 @@ class MavlinkAdapter:
         return mav.MAV_RESULT_UNSUPPORTED
 
     def _request(self, vehicle: Vehicle, msg_id: int) -> int:
-        if self.send_message(vehicle, msg_id):
-            return mav.MAV_RESULT_ACCEPTED
-        return mav.MAV_RESULT_UNSUPPORTED
+        """Send message ``msg_id`` once, after the acknowledgement."""
+        if msg_id not in self._senders() or not vehicle.telemetry:
+            return mav.MAV_RESULT_UNSUPPORTED
+        self._after_ack.append(lambda: self.send_message(vehicle, msg_id))
+        return mav.MAV_RESULT_ACCEPTED
 
     def _handle_request_data_stream(self, vehicle: Vehicle, msg: Any) -> None:
         for msg_id in DATA_STREAMS.get(msg.req_stream_id, ()):

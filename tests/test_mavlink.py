@@ -1,0 +1,273 @@
+"""``skybridge mavlink`` and ``skybridge monitor`` over real UDP on loopback: a pymavlink ground
+station talks to the adapter, which talks to a real-time bridge flown by the shipped policy."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+
+from agent.fly import Autopilot
+from agent.policy import load_policy
+from bridge.client import RemoteEnv
+from bridge.mavlink import MODE_AUTOPILOT, STREAMS, MavlinkAdapter, mav, mavutil
+from bridge.session import open_session
+from tests.bus import wait_until
+
+SHIPPED_POLICY = Path(__file__).parents[1] / "agent" / "policies" / "c172.pt"
+FT = 0.3048
+KEY = bytes(range(32))
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def ground_station(port: int):
+    """A GCS as QGroundControl is one: it listens and answers the vehicle's address."""
+    return mavutil.mavlink_connection(
+        f"udpin:127.0.0.1:{port}", source_system=255, source_component=190, dialect="ardupilotmega"
+    )
+
+
+@contextlib.contextmanager
+def flying(router_endpoint, hosted, signing_key=None, adapter=True):
+    """A real-time bridge ``mav`` (speed 1) flown by the shipped policy, the MAVLink adapter
+    sending to a fresh loopback port, and a ground station listening there."""
+    hosted("mav", 1, speed=1.0, variant="hold-trimmed", episode_s=900.0)
+    with contextlib.ExitStack() as stack:
+        session = open_session(connect=[router_endpoint])
+        stack.callback(session.close)
+        autopilot = Autopilot(session, load_policy(SHIPPED_POLICY), "mav", name="ap-mav")
+        stack.callback(autopilot.close)
+        flight = threading.Thread(target=autopilot.fly_realtime, args=(None,))
+        flight.start()
+        stack.callback(flight.join, 10.0)
+        stack.callback(autopilot.stop.set)
+        port = free_udp_port()
+        gcs = ground_station(port)
+        stack.callback(gcs.close)
+        vehicle = None
+        if adapter:
+            vehicle = MavlinkAdapter(session, f"udpout:127.0.0.1:{port}", signing_key)
+            stack.callback(vehicle.close)
+            serving = threading.Thread(target=vehicle.run)
+            serving.start()
+            stack.callback(serving.join, 10.0)
+            stack.callback(vehicle.stop.set)
+        yield gcs, vehicle, autopilot, port
+
+
+def receive(gcs, kind: str, timeout: float = 5.0, **fields):
+    """The next message of type ``kind`` whose attributes equal ``fields``."""
+    deadline = time.monotonic() + timeout
+    while (left := deadline - time.monotonic()) > 0:
+        msg = gcs.recv_match(type=kind, blocking=True, timeout=left)
+        if msg is not None and all(getattr(msg, k) == v for k, v in fields.items()):
+            return msg
+    raise AssertionError(f"no {kind} {fields} within {timeout} s")
+
+
+def rates(gcs, seconds: float) -> dict[str, float]:
+    """Messages per second of each type from system 1, from the receive times."""
+    times: dict[str, list[float]] = defaultdict(list)
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        msg = gcs.recv_match(blocking=True, timeout=0.1)
+        if msg is not None and msg.get_srcSystem() == 1:
+            times[msg.get_type()].append(time.monotonic())
+    return {kind: (len(t) - 1) / (t[-1] - t[0]) for kind, t in times.items() if len(t) > 2}
+
+
+def command(gcs, cmd: int, *params: float, timeout: float = 5.0):
+    params = (*params, *[0.0] * (7 - len(params)))
+    gcs.mav.command_long_send(1, 1, cmd, 0, *params)
+    return receive(gcs, "COMMAND_ACK", timeout, command=cmd)
+
+
+def test_streams_arrive_at_their_rates_and_follow_rate_requests(router_endpoint, hosted):
+    with flying(router_endpoint, hosted) as (gcs, _, _, _):
+        heartbeat = receive(gcs, "HEARTBEAT", custom_mode=MODE_AUTOPILOT)  # the policy flies it
+        assert heartbeat.type == mav.MAV_TYPE_FIXED_WING
+        assert heartbeat.autopilot == mav.MAV_AUTOPILOT_GENERIC
+        assert heartbeat.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED  # airborne
+        measured = rates(gcs, 6.0)
+        print("default stream rates (Hz):", {k: round(v, 2) for k, v in measured.items()})
+        for msg_id, interval in STREAMS.items():
+            name = mav.mavlink_map[msg_id].msgname
+            assert measured[name] == pytest.approx(1.0 / interval, rel=0.2), name
+        position = receive(gcs, "GLOBAL_POSITION_INT")
+        assert position.alt / 1000 / FT == pytest.approx(6000.0, abs=100.0)
+        assert position.lat / 1e7 == pytest.approx(47.45, abs=0.1)
+        # A GCS asks for other rates: ATTITUDE at 8 Hz (SET_MESSAGE_INTERVAL), VFR_HUD at 2 Hz
+        # (REQUEST_DATA_STREAM EXTRA2) and no GPS_RAW_INT.
+        ack = command(gcs, mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_ATTITUDE, 125_000)
+        assert ack.result == mav.MAV_RESULT_ACCEPTED
+        ack = command(gcs, mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_GPS_RAW_INT, -1)
+        assert ack.result == mav.MAV_RESULT_ACCEPTED
+        gcs.mav.request_data_stream_send(1, 1, mav.MAV_DATA_STREAM_EXTRA2, 2, 1)
+        time.sleep(0.3)
+        changed = rates(gcs, 4.0)
+        print("requested stream rates (Hz):", {k: round(v, 2) for k, v in changed.items()})
+        assert changed["ATTITUDE"] == pytest.approx(8.0, rel=0.2)
+        assert changed["VFR_HUD"] == pytest.approx(2.0, rel=0.2)
+        assert "GPS_RAW_INT" not in changed
+        assert changed["GLOBAL_POSITION_INT"] == pytest.approx(5.0, rel=0.2)  # untouched
+
+
+def test_answers_the_qgroundcontrol_connect_sequence(router_endpoint, hosted):
+    with flying(router_endpoint, hosted) as (gcs, vehicle, autopilot, _):
+        receive(gcs, "HEARTBEAT", custom_mode=MODE_AUTOPILOT)
+        gcs.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        ack = command(gcs, mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+        assert ack.result == mav.MAV_RESULT_ACCEPTED
+        version = receive(gcs, "AUTOPILOT_VERSION")
+        assert version.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        assert bytes(version.flight_custom_version).rstrip(b"\0") == autopilot.policy.name.encode()[:8]
+        gcs.mav.param_request_list_send(1, 1)
+        params = {}
+        while len(params) < 4:
+            value = receive(gcs, "PARAM_VALUE")
+            params[value.param_id] = value.param_value
+            assert value.param_count == 4
+        assert params["TGT_ALT_FT"] == pytest.approx(6000.0)
+        assert params["TGT_HDG_DEG"] == pytest.approx(164.0)
+        assert params["AP_ENGAGED"] == 1.0
+        gcs.mav.mission_request_list_send(1, 1)
+        assert receive(gcs, "MISSION_COUNT").count == 0
+        ack = command(gcs, mav.MAV_CMD_NAV_TAKEOFF)
+        assert ack.result == mav.MAV_RESULT_UNSUPPORTED
+        # Out of the envelope, or not a target the policy flies: denied, with the reason.
+        ack = command(gcs, mav.MAV_CMD_DO_CHANGE_ALTITUDE, 30_000 * FT, mav.MAV_FRAME_GLOBAL)
+        assert ack.result == mav.MAV_RESULT_DENIED
+        assert "outside" in receive(gcs, "STATUSTEXT").text
+        ack = command(gcs, mav.MAV_CMD_DO_CHANGE_SPEED, 0, 50.0, -1)
+        assert ack.result == mav.MAV_RESULT_DENIED
+        assert "airspeed" in receive(gcs, "STATUSTEXT").text
+        # A parameter write and the yaw of a reposition change the autopilot's target.
+        gcs.mav.param_set_send(1, 1, b"TGT_HDG_DEG", 170.0, mav.MAV_PARAM_TYPE_REAL32)
+        receive(gcs, "PARAM_VALUE", param_id="TGT_HDG_DEG")
+        probe = RemoteEnv("c172", "mav", connect=[router_endpoint])
+        try:
+            assert wait_until(lambda: probe.telemetry()["target_heading_deg"] == 170.0)
+            nan = math.nan
+            ack = command(gcs, mav.MAV_CMD_DO_REPOSITION, -1, 0, 0, 175.0, nan, nan, nan)
+            assert ack.result == mav.MAV_RESULT_ACCEPTED
+            assert wait_until(lambda: probe.telemetry()["target_heading_deg"] == 175.0)
+            ack = command(gcs, mav.MAV_CMD_DO_REPOSITION, -1, 0, 0, nan, 47.0, -122.0, 2000.0)
+            assert ack.result == mav.MAV_RESULT_DENIED  # goto a position: not a target here
+        finally:
+            probe.close()
+        assert vehicle.counts["denied"] == 3
+        assert vehicle.counts["unsupported"] == 1
+
+
+def test_do_change_altitude_is_acknowledged_and_flown(router_endpoint, hosted):
+    """The shipped policy flies the aircraft in real time (speed 1); DO_CHANGE_ALTITUDE
+    commands 150 ft lower (the policy descends well; it does not climb, see docs/agent.md)."""
+    with flying(router_endpoint, hosted) as (gcs, _, _, _):
+        receive(gcs, "HEARTBEAT", custom_mode=MODE_AUTOPILOT)
+        ack = command(gcs, mav.MAV_CMD_DO_CHANGE_ALTITUDE, 5850 * FT, mav.MAV_FRAME_GLOBAL)
+        assert ack.result == mav.MAV_RESULT_ACCEPTED
+        started = time.monotonic()
+        altitude = math.nan
+        while time.monotonic() - started < 40.0:
+            altitude = receive(gcs, "GLOBAL_POSITION_INT").alt / 1000 / FT
+            if abs(altitude - 5850.0) < 10.0:
+                break
+        print(f"reached {altitude:.0f} ft after {time.monotonic() - started:.1f} s")
+        assert abs(altitude - 5850.0) < 10.0  # in the altitude band
+        probe = RemoteEnv("c172", "mav", connect=[router_endpoint])
+        try:  # the bridge reports what MAVLink showed
+            record = probe.telemetry(["altitude_ft", "target_altitude_ft"])
+        finally:
+            probe.close()
+        assert record["target_altitude_ft"] == pytest.approx(5850.0, abs=0.01)
+        assert abs(record["altitude_ft"] - 5850.0) < 20.0
+
+
+def test_signing_rejects_unsigned_and_wrongly_signed_commands(router_endpoint, hosted):
+    with flying(router_endpoint, hosted, signing_key=KEY) as (gcs, vehicle, _, _):
+        heartbeat = receive(gcs, "HEARTBEAT")
+        assert heartbeat._header.incompat_flags & mav.MAVLINK_IFLAG_SIGNED  # telemetry signed
+        gcs.mav.command_long_send(
+            1, 1, mav.MAV_CMD_DO_CHANGE_ALTITUDE, 0, 5900 * FT, 0, 0, 0, 0, 0, 0
+        )
+        with pytest.raises(AssertionError):
+            receive(gcs, "COMMAND_ACK", timeout=1.5)
+        assert vehicle.rejected_signatures == 1
+        gcs.setup_signing(bytes(32), sign_outgoing=True)  # the wrong key
+        gcs.mav.command_long_send(
+            1, 1, mav.MAV_CMD_DO_CHANGE_ALTITUDE, 0, 5900 * FT, 0, 0, 0, 0, 0, 0
+        )
+        with pytest.raises(AssertionError):
+            receive(gcs, "COMMAND_ACK", timeout=1.5)
+        assert vehicle.rejected_signatures == 2
+        assert vehicle.counts["commands"] == 0
+        gcs.setup_signing(KEY, sign_outgoing=True)
+        ack = command(gcs, mav.MAV_CMD_DO_CHANGE_ALTITUDE, 5900 * FT, mav.MAV_FRAME_GLOBAL)
+        assert ack.result == mav.MAV_RESULT_ACCEPTED
+        assert ack.get_signed()
+
+
+def skybridge(*args: str) -> list[str]:
+    return [sys.executable, "-m", "sim.cli", *args]
+
+
+def test_monitor_once_json_reports_the_vehicle(router_endpoint, hosted):
+    with flying(router_endpoint, hosted, adapter=False) as (gcs, _, _, port):
+        gcs.close()  # the monitor listens on this port instead
+        adapter = subprocess.Popen(
+            skybridge("mavlink", "--out", f"udpout:127.0.0.1:{port}", "--connect", router_endpoint),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
+        try:
+            monitor = subprocess.run(
+                skybridge("monitor", "--connect", f"udpin:127.0.0.1:{port}", "--once", "--json"),
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
+        finally:
+            adapter.terminate()
+            _, adapter_err = adapter.communicate(timeout=10)
+        assert monitor.returncode == 0, monitor.stderr
+        assert adapter.returncode == 0, adapter_err
+        (vehicle,) = json.loads(monitor.stdout)["vehicles"]
+        assert vehicle["sysid"] == 1
+        assert vehicle["mode"] == "autopilot"
+        assert vehicle["armed"] is True
+        assert vehicle["altitude_ft"] == pytest.approx(6000.0, abs=100.0)
+        assert vehicle["target_altitude_ft"] == pytest.approx(6000.0)
+        assert vehicle["target_heading_deg"] == pytest.approx(164.0)
+        assert 50.0 < vehicle["airspeed_kts"] < 150.0
+        assert vehicle["link"]["heartbeats"] >= 1
+        assert 0.0 <= vehicle["link"]["loss_pct"] <= 5.0
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["mavlink", "--signing-key", "/nonexistent/key"], "error:"),
+        (["mavlink", "--out", "nosuchkind:1"], "error:"),
+        (["monitor", "--connect", "nosuchkind:1", "--once"], "error:"),
+        (["monitor", "--once", "--timeout", "-1"], "error:"),
+    ],
+)
+def test_commands_reject_bad_input_with_a_clear_error(args, message):
+    result = subprocess.run(skybridge(*args), capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    assert message in result.stderr
+    assert "Traceback" not in result.stderr
