@@ -74,7 +74,7 @@ from bridge.protocol import (
 )
 
 os.environ.setdefault("MAVLINK20", "1")  # pymavlink picks the wire version at import
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
 DIALECT = "ardupilotmega"  # common + the GUIDED_CHANGE_* commands
 mavutil.set_dialect(DIALECT)
@@ -221,7 +221,7 @@ class MavlinkAdapter:
             self.conn = mavutil.mavlink_connection(
                 out, source_system=1, source_component=1, dialect=DIALECT
             )
-        except (OSError, ValueError) as exc:
+        except Exception as exc:  # pymavlink raises whatever its transport raises
             raise ValueError(f"cannot open MAVLink connection {out!r}: {exc}") from None
         if signing_key is not None:
             self.conn.setup_signing(signing_key, True, allow_unsigned)

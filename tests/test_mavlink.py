@@ -134,7 +134,9 @@ def test_answers_the_qgroundcontrol_connect_sequence(router_endpoint, hosted):
         assert ack.result == mav.MAV_RESULT_ACCEPTED
         version = receive(gcs, "AUTOPILOT_VERSION")
         assert version.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
-        assert bytes(version.flight_custom_version).rstrip(b"\0") == autopilot.policy.name.encode()[:8]
+        assert (
+            bytes(version.flight_custom_version).rstrip(b"\0") == autopilot.policy.name.encode()[:8]
+        )
         gcs.mav.param_request_list_send(1, 1)
         params = {}
         while len(params) < 4:

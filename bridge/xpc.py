@@ -1,0 +1,522 @@
+"""``skybridge xpc``: the X-Plane Connect UDP protocol over the bus, for existing XPC clients.
+
+The adapter listens on UDP ``--port`` (49009, the plugin's) and speaks the plugin's binary
+messages (v1.3 layouts: a 4-byte header, one ignored byte, little-endian fields) for the
+instances of one bridge: XPC aircraft ``ac`` is instance ``ac`` of ``--bridge`` (the first
+bridge found by default). Each message maps onto one bus call:
+
+====  =====================================  ===========================================
+XPC   reply                                  on the bus
+====  =====================================  ===========================================
+CONN  CONF, 6 bytes, to the new port         later replies to this client go there
+SIMU  none                                   ``pause``: 0 resume all, 1 pause all, 2 toggle,
+                                             100+ac pause one, 200+ac resume one
+CTRL  none (26, 27 or 31 bytes)              a ``Control`` put on the instance's ``ctrl``
+                                             key (flies on a real-time bridge); -998
+                                             keeps a value, gear / flaps / speedbrake
+                                             are ignored (fixed gear, no flaps)
+GETC  CTRL, 31 bytes                         the controls last put
+POSI  none (34 or 46 bytes)                  ``set``; -998 keeps a value, altitude in m
+GETP  POSI, 34 bytes (46 with --getp-size)   ``get`` of the position and attitude
+DREF  none                                   the controls, the throttle and the pause
+                                             datarefs are written; others are ignored
+                                             and counted
+GETD  RESP                                   ``get``, through :data:`DATAREFS`; unknown
+                                             datarefs get an empty row, as the plugin
+TEXT  none                                   kept (``last_text``)
+====  =====================================  ===========================================
+
+Every reply goes to the request's source address (or the port its ``CONN`` chose). A
+datagram of the wrong length, an unknown header, a non-finite value or a bad string is
+dropped and counted as malformed; a well-formed request the bridge refuses (a position out of
+range, an aircraft it does not host) is counted as rejected. Nothing stops the adapter but
+SIGINT / SIGTERM. The X-Plane CTRL order is pitch, roll, yaw, throttle (0..1); the bus's is
+aileron, elevator, rudder, throttle (-1..1, see ``sim/c172.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import math
+import socket
+import struct
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+from rich.console import Console
+
+from bridge.cli import add_bus_arguments, open_bus_session, stop_on_signals
+from bridge.client import BridgeError, BridgeLost, BridgeRejected, Bus
+from bridge.protocol import (
+    DEFAULT_PREFIX,
+    Control,
+    Event,
+    GetReply,
+    GetRequest,
+    Message,
+    PauseReply,
+    PauseRequest,
+    ProtocolError,
+    SetPoseReply,
+    SetPoseRequest,
+    decode,
+    encode,
+)
+
+DEFAULT_PORT = 49009
+FT = 0.3048  # metres per foot
+KT = 0.514444  # m/s per knot
+SENTINEL = -998.0
+MAX_AIRCRAFT = 20  # the plugin's multiplayer tables
+
+Telemetry = dict[str, Any]
+# Each dataref the adapter reads: its values from a telemetry record (X-Plane units and sizes).
+DATAREFS: dict[str, Callable[[Telemetry], list[float]]] = {
+    "sim/flightmodel/position/latitude": lambda t: [t["latitude_deg"]],
+    "sim/flightmodel/position/longitude": lambda t: [t["longitude_deg"]],
+    "sim/flightmodel/position/elevation": lambda t: [t["altitude_ft"] * FT],
+    "sim/flightmodel/position/y_agl": lambda t: [t["altitude_agl_ft"] * FT],
+    "sim/flightmodel/position/theta": lambda t: [t["pitch_deg"]],
+    "sim/flightmodel/position/phi": lambda t: [t["roll_deg"]],
+    "sim/flightmodel/position/psi": lambda t: [t["heading_true_deg"]],
+    "sim/flightmodel/position/true_theta": lambda t: [t["pitch_deg"]],
+    "sim/flightmodel/position/true_phi": lambda t: [t["roll_deg"]],
+    "sim/flightmodel/position/true_psi": lambda t: [t["heading_true_deg"]],
+    "sim/flightmodel/position/P": lambda t: [t["roll_rate_dps"]],
+    "sim/flightmodel/position/Q": lambda t: [t["pitch_rate_dps"]],
+    "sim/flightmodel/position/R": lambda t: [t["yaw_rate_dps"]],
+    # X-Plane's local frame: x east, y up, z south (m/s).
+    "sim/flightmodel/position/local_vx": lambda t: [t["velocity_east_fps"] * FT],
+    "sim/flightmodel/position/local_vy": lambda t: [-t["velocity_down_fps"] * FT],
+    "sim/flightmodel/position/local_vz": lambda t: [-t["velocity_north_fps"] * FT],
+    "sim/flightmodel/position/indicated_airspeed": lambda t: [t["airspeed_kcas"]],
+    "sim/flightmodel/position/true_airspeed": lambda t: [t["airspeed_ktas"] * KT],
+    "sim/flightmodel/position/groundspeed": lambda t: [t["groundspeed_kts"] * KT],
+    "sim/flightmodel/position/vh_ind_fpm": lambda t: [t["vertical_speed_fpm"]],
+    "sim/flightmodel/position/vh_ind": lambda t: [t["vertical_speed_fpm"] * FT / 60],
+    "sim/flightmodel/position/alpha": lambda t: [t["alpha_deg"]],
+    "sim/flightmodel/position/beta": lambda t: [t["beta_deg"]],
+    "sim/flightmodel/misc/h_ind": lambda t: [t["altitude_ft"]],
+    "sim/flightmodel/forces/g_nrml": lambda t: [t["load_factor"]],
+    "sim/cockpit2/gauges/indicators/airspeed_kts_pilot": lambda t: [t["airspeed_kcas"]],
+    "sim/cockpit2/gauges/indicators/altitude_ft_pilot": lambda t: [t["altitude_ft"]],
+    "sim/cockpit2/gauges/indicators/vvi_fpm_pilot": lambda t: [t["vertical_speed_fpm"]],
+    "sim/flightmodel/controls/wing1l_ail1def": lambda t: [t["aileron_deg"]],
+    "sim/flightmodel/controls/hstab1_elv2def": lambda t: [t["elevator_deg"]],
+    "sim/flightmodel/controls/vstab2_rud1def": lambda t: [t["rudder_deg"]],
+    "sim/flightmodel2/gear/on_ground": lambda t: [float(t["on_ground"])] * 3,  # three wheels
+    "sim/flightmodel/failures/onground_any": lambda t: [float(t["on_ground"])],
+    "sim/flightmodel/engine/ENGN_running": lambda t: _engine(float(t["engine_rpm"] > 300.0)),
+    "sim/flightmodel/engine/ENGN_thro": lambda t: _engine(t["throttle"]),
+    "sim/cockpit2/engine/indicators/engine_speed_rpm": lambda t: _engine(t["engine_rpm"]),
+    "sim/flightmodel/engine/ENGN_tacrad": lambda t: _engine(t["engine_rpm"] * math.pi / 30),
+    "sim/time/total_running_time_sec": lambda t: [t["time_s"]],
+    "sim/time/total_flight_time_sec": lambda t: [t["time_s"]],
+    "sim/cockpit/switches/gear_handle_status": lambda t: [1.0],  # fixed gear, always down
+    "sim/flightmodel/controls/flaprqst": lambda t: [0.0],  # no flaps on the bus
+    "sim/flightmodel/controls/sbrkrqst": lambda t: [0.0],
+}
+# The held controls (XPC order and units), readable and writable.
+CONTROL_DATAREFS = {
+    "sim/joystick/yoke_pitch_ratio": 0,
+    "sim/joystick/yoke_roll_ratio": 1,
+    "sim/joystick/yoke_heading_ratio": 2,
+    "sim/cockpit2/controls/yoke_pitch_ratio": 0,
+    "sim/cockpit2/controls/yoke_roll_ratio": 1,
+    "sim/cockpit2/controls/yoke_heading_ratio": 2,
+    "sim/flightmodel/engine/ENGN_thro_use": 3,
+}
+PAUSE_DATAREF = "sim/operation/override/override_planepath"
+THROTTLE_DATAREF = "sim/flightmodel/engine/ENGN_thro"
+NEUTRAL = (0.0, 0.0, 0.0, 0.5)  # the bridge's neutral action in XPC units: half throttle
+_POSE_FIELDS = ("latitude_deg", "longitude_deg", "altitude_ft", "pitch_deg", "roll_deg")
+_GETP_FIELDS = (*_POSE_FIELDS, "heading_true_deg")
+_POSI = {34: struct.Struct("<4sxBfffffff"), 46: struct.Struct("<4sxBdddffff")}
+_CTRL = struct.Struct("<4sxffffbfBf")  # the 31-byte form; 26 and 27 bytes are its prefixes
+_CTRL_VALUES = struct.Struct("<ffffbf")
+
+
+def _engine(value: float) -> list[float]:
+    """An X-Plane per-engine array (8 engines): the C172's one engine, then zeros."""
+    return [float(value)] + [0.0] * 7
+
+
+class Malformed(ValueError):
+    """A datagram that is not a valid XPC message."""
+
+
+class Rejected(ValueError):
+    """A valid XPC request the bridge (or the adapter) refuses."""
+
+
+def _given(value: float) -> bool:
+    """False for XPC's "no change" sentinel (-998, as the plugin tests it)."""
+    return not -999.1 < value < -997.9
+
+
+def _finite(*values: float) -> None:
+    if not all(math.isfinite(v) for v in values):
+        raise Malformed("non-finite value")
+
+
+class XpcServer:
+    """Serves XPC on ``host:port`` for the instances of ``bridge``; call :meth:`serve`."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        bridge: str | None = None,
+        host: str = "127.0.0.1",
+        port: int = DEFAULT_PORT,
+        getp_size: int = 34,
+        sim: str = "c172",
+        prefix: str = DEFAULT_PREFIX,
+        discover_timeout: float = 5.0,
+    ) -> None:
+        if getp_size not in _POSI:
+            raise ValueError(f"GETP replies are 34 or 46 bytes, not {getp_size}")
+        self.getp = _POSI[getp_size]
+        self.bus = Bus(sim, prefix=prefix, timeout=2.0, session=session)
+        try:
+            self.info = self.bus.discover([bridge] if bridge else None, discover_timeout)[0]
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        except BaseException:
+            self.bus.close()
+            raise
+        try:
+            self.sock.bind((host, port))
+        except OSError as exc:
+            self.sock.close()
+            self.bus.close()
+            raise ValueError(f"cannot listen on udp {host}:{port}: {exc}") from None
+        self.sock.settimeout(0.2)
+        self.address = self.sock.getsockname()
+        self.keys = self.bus.keys(self.info.bridge)
+        self.count = min(self.info.count, MAX_AIRCRAFT)
+        self.controls = [list(NEUTRAL) for _ in range(self.count)]
+        self.paused = [False] * self.count
+        self.reply_ports: dict[tuple[str, int], int] = {}
+        self.counts = {
+            "handled": 0,
+            "replies": 0,
+            "malformed": 0,
+            "rejected": 0,
+            "unsupported": 0,
+            "ignored_drefs": 0,
+        }
+        self.last_text = ""
+        self.stop = threading.Event()
+        self._ctrl = [
+            session.declare_publisher(self.keys.instance_verb(i, "ctrl")) for i in range(self.count)
+        ]
+        self._events = session.declare_subscriber(
+            self.keys.instance_verb("*", "event"), self._on_event
+        )
+
+    def close(self) -> None:
+        self._events.undeclare()
+        for publisher in self._ctrl:
+            publisher.undeclare()
+        self.sock.close()
+        self.bus.close()
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        with contextlib.suppress(ProtocolError):
+            event = decode(sample.payload.to_bytes(), Event)
+            if event.kind in ("pause", "resume") and event.instance < self.count:
+                self.paused[event.instance] = event.kind == "pause"
+
+    # -- the loop -------------------------------------------------------------------------------
+
+    def serve(self) -> None:
+        """Answer datagrams until :attr:`stop` is set."""
+        while not self.stop.is_set():
+            try:
+                data, source = self.sock.recvfrom(65535)
+            except TimeoutError:
+                continue
+            except OSError:
+                if self.stop.is_set():
+                    return
+                continue  # e.g. ECONNREFUSED from an earlier reply to a closed port
+            reply = self.handle(data, source)
+            if reply is not None:
+                destination = (source[0], self.reply_ports.get(source, source[1]))
+                with contextlib.suppress(OSError):
+                    self.sock.sendto(reply, destination)
+                    self.counts["replies"] += 1
+
+    def handle(self, data: bytes, source: tuple[str, int]) -> bytes | None:
+        """The reply to one datagram (or ``None``); every failure is counted, never raised."""
+        try:
+            if len(data) < 5:
+                raise Malformed("shorter than a header")
+            header = data[:4].decode("ascii", errors="replace")
+            handler = _HANDLERS.get(header)
+            if handler is None:
+                key = "unsupported" if header in _KNOWN_UNSUPPORTED else "malformed"
+                self.counts[key] += 1
+                return None
+            reply = handler(self, data, source)
+        except Malformed:
+            self.counts["malformed"] += 1
+            return None
+        except (Rejected, BridgeRejected, BridgeError, BridgeLost, TimeoutError):
+            self.counts["rejected"] += 1
+            return None
+        self.counts["handled"] += 1
+        return reply
+
+    # -- bus calls ------------------------------------------------------------------------------
+
+    def _aircraft(self, ac: int) -> int:
+        if not 0 <= ac < self.count:
+            raise Rejected(f"no aircraft {ac}: bridge {self.info.bridge} hosts {self.count}")
+        return ac
+
+    def _query(self, ac: int, verb: str, request: Message, reply_type: type[Message]) -> Any:
+        key = self.keys.instance_verb(self._aircraft(ac), verb)
+        return self.bus.query_all([(self.info.bridge, key, request)], reply_type)[0]
+
+    def _telemetry(self, ac: int, fields: list[str] | None = None) -> Telemetry:
+        return self._query(ac, "get", GetRequest(fields=fields), GetReply).values[0]
+
+    def _pause(self, ac: int, paused: bool) -> None:
+        self.paused[ac] = self._query(ac, "pause", PauseRequest(paused=paused), PauseReply).paused[
+            0
+        ]
+
+    def _put_controls(self, ac: int, values: list[float]) -> None:
+        """Hold ``values`` (XPC pitch, roll, yaw, throttle; -998 keeps) on aircraft ``ac``."""
+        held = self.controls[self._aircraft(ac)]
+        for i, value in enumerate(values):
+            if _given(value):
+                held[i] = value
+        pitch, roll, yaw, throttle = held
+        action = [roll, pitch, yaw, 2.0 * throttle - 1.0]
+        self._ctrl[ac].put(encode(Control(action=[max(-1.0, min(1.0, a)) for a in action])))
+
+    # -- messages -------------------------------------------------------------------------------
+
+    def _conn(self, data: bytes, source: tuple[str, int]) -> bytes:
+        if len(data) != 7:
+            raise Malformed("CONN is 7 bytes")
+        (port,) = struct.unpack_from("<H", data, 5)
+        if port == 0:
+            raise Malformed("CONN port 0")
+        self.reply_ports[source] = port
+        return struct.pack("<4sxB", b"CONF", 0)
+
+    def _simu(self, data: bytes, source: tuple[str, int]) -> None:
+        if len(data) != 6:
+            raise Malformed("SIMU is 6 bytes")
+        value = data[5]
+        if value in (0, 1, 2):
+            for ac in range(self.count):
+                self._pause(ac, not self.paused[ac] if value == 2 else value == 1)
+        elif 100 <= value < 100 + MAX_AIRCRAFT:
+            self._pause(self._aircraft(value - 100), True)
+        elif 200 <= value < 200 + MAX_AIRCRAFT:
+            self._pause(self._aircraft(value - 200), False)
+        else:
+            raise Malformed(f"SIMU value {value}")
+
+    def _ctrl_message(self, data: bytes, source: tuple[str, int]) -> None:
+        if len(data) not in (26, 27, 31):
+            raise Malformed("CTRL is 26, 27 or 31 bytes")
+        pitch, roll, yaw, throttle, _gear, flaps = _CTRL_VALUES.unpack_from(data, 5)
+        _finite(pitch, roll, yaw, throttle, flaps)
+        if len(data) == 31:
+            _finite(*struct.unpack_from("<f", data, 27))
+        self._put_controls(data[26] if len(data) > 26 else 0, [pitch, roll, yaw, throttle])
+
+    def _getc(self, data: bytes, source: tuple[str, int]) -> bytes:
+        if len(data) != 6:
+            raise Malformed("GETC is 6 bytes")
+        ac = self._aircraft(data[5])
+        return _CTRL.pack(b"CTRL", *self.controls[ac], 1, 0.0, ac, 0.0)
+
+    def _posi(self, data: bytes, source: tuple[str, int]) -> None:
+        layout = _POSI.get(len(data))
+        if layout is None:
+            raise Malformed("POSI is 34 or 46 bytes")
+        _, ac, lat, lon, alt_m, pitch, roll, heading, _gear = layout.unpack(data)
+        _finite(lat, lon, alt_m, pitch, roll, heading)
+        pose = {
+            name: value
+            for name, value in (
+                ("latitude_deg", lat),
+                ("longitude_deg", lon),
+                ("altitude_ft", alt_m / FT),
+                ("pitch_deg", pitch),
+                ("roll_deg", roll),
+                ("heading_deg", heading % 360.0),
+            )
+            if _given(value if name != "altitude_ft" else alt_m)
+        }
+        if pose:
+            self._query(ac, "set", SetPoseRequest(**pose), SetPoseReply)
+        else:
+            self._aircraft(ac)
+
+    def _getp(self, data: bytes, source: tuple[str, int]) -> bytes:
+        if len(data) != 6:
+            raise Malformed("GETP is 6 bytes")
+        t = self._telemetry(data[5], list(_GETP_FIELDS))
+        lat, lon, alt_ft, pitch, roll, heading = (t[f] for f in _GETP_FIELDS)
+        # Byte 5 is the gear handle (down: 1), as the plugin sends it; gear deploy 1.0.
+        return self.getp.pack(b"POSI", 1, lat, lon, alt_ft * FT, pitch, roll, heading, 1.0)
+
+    def _dref(self, data: bytes, source: tuple[str, int]) -> None:
+        writes = list(_rows(data, 5, with_values=True))
+        if not writes:
+            raise Malformed("DREF without datarefs")
+        for name, values in writes:
+            _finite(*values)
+            if not values:
+                raise Malformed(f"DREF {name} without values")
+        for name, values in writes:
+            if name in CONTROL_DATAREFS or name == THROTTLE_DATAREF:
+                controls = [SENTINEL] * 4
+                controls[CONTROL_DATAREFS.get(name, 3)] = values[0]
+                self._put_controls(0, controls)
+            elif name == PAUSE_DATAREF:
+                for ac, value in enumerate(values[: self.count]):
+                    self._pause(ac, value != 0.0)
+            else:
+                self.counts["ignored_drefs"] += 1
+
+    def _getd(self, data: bytes, source: tuple[str, int]) -> bytes:
+        if len(data) < 6:
+            raise Malformed("GETD without a count")
+        names = [name for name, _ in _rows(data, 6, with_values=False)]
+        if len(names) != data[5]:
+            raise Malformed(f"GETD says {data[5]} datarefs, has {len(names)}")
+        telemetry = self._telemetry(0) if any(n in DATAREFS for n in names) else {}
+        rows = [self._dataref(name, telemetry) for name in names]
+        reply = bytearray(struct.pack("<4sxB", b"RESP", len(rows)))
+        for row in rows:
+            reply += struct.pack(f"<B{len(row)}f", len(row), *row)
+        return bytes(reply)
+
+    def _dataref(self, name: str, telemetry: Telemetry) -> list[float]:
+        if name in DATAREFS:
+            return [float(v) for v in DATAREFS[name](telemetry)]
+        if name in CONTROL_DATAREFS:
+            return [self.controls[0][CONTROL_DATAREFS[name]]]
+        if name == PAUSE_DATAREF:
+            return [float(p) for p in self.paused] + [0.0] * (MAX_AIRCRAFT - self.count)
+        return []  # unknown: an empty row, as the plugin answers
+
+    def _text(self, data: bytes, source: tuple[str, int]) -> None:
+        if len(data) < 14 or len(data) != 14 + data[13]:
+            raise Malformed("TEXT length")
+        self.last_text = data[14:].decode("utf-8", errors="replace")
+
+
+def _rows(data: bytes, offset: int, with_values: bool):
+    """The ``(name, values)`` rows of a DREF (``with_values``) or GETD body from ``offset``;
+    the body must end exactly on a row."""
+    while offset < len(data):
+        size = data[offset]
+        name_bytes = data[offset + 1 : offset + 1 + size]
+        offset += 1 + size
+        if size == 0 or len(name_bytes) != size:
+            raise Malformed("bad dataref name")
+        try:
+            name = name_bytes.decode("ascii")
+        except UnicodeDecodeError:
+            raise Malformed("dataref name is not ASCII") from None
+        values: tuple[float, ...] = ()
+        if with_values:
+            if offset >= len(data):
+                raise Malformed(f"DREF {name} without a value count")
+            count = data[offset]
+            end = offset + 1 + 4 * count
+            if end > len(data):
+                raise Malformed(f"DREF {name} truncated")
+            values = struct.unpack_from(f"<{count}f", data, offset + 1)
+            offset = end
+        yield name, values
+
+
+_HANDLERS: dict[str, Callable[[XpcServer, bytes, tuple[str, int]], bytes | None]] = {
+    "CONN": XpcServer._conn,
+    "SIMU": XpcServer._simu,
+    "CTRL": XpcServer._ctrl_message,
+    "GETC": XpcServer._getc,
+    "POSI": XpcServer._posi,
+    "GETP": XpcServer._getp,
+    "DREF": XpcServer._dref,
+    "GETD": XpcServer._getd,
+    "TEXT": XpcServer._text,
+}
+# Valid XPC (or X-Plane) messages this adapter does not act on: counted, not malformed.
+_KNOWN_UNSUPPORTED = frozenset(
+    {"DATA", "VIEW", "WYPT", "COMM", "GETT", "POST", "DSEL", "USEL", "DCOC", "UCOC", "MOUS"}
+    | {"CHAR", "MENU", "SOUN", "FAIL", "RECO", "PAPT", "VEHN", "VEH1", "VEHA", "GSET"}
+    | {"OBJN", "OBJL", "ISET", "BOAT"}
+)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "xpc",
+        help="serve the X-Plane Connect UDP protocol (port 49009) over the bus",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="UDP port (default 49009)")
+    parser.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to listen on (default 127.0.0.1; 0.0.0.0 serves other hosts)",
+    )
+    parser.add_argument(
+        "--bridge", default=None, help="bridge whose instances are aircraft 0.. (default: first)"
+    )
+    parser.add_argument(
+        "--getp-size",
+        type=int,
+        choices=sorted(_POSI),
+        default=34,
+        help="GETP reply: 34 bytes (floats, every client reads it; default) or 46 (doubles, "
+        "the plugin since v1.3-rc6)",
+    )
+    parser.add_argument("--sim", default="c172", help="sim of the bridge")
+    add_bus_arguments(parser)
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    console = Console(stderr=True)
+    if not 0 <= args.port <= 65535:
+        console.print(f"[red]error:[/red] --port must be 0..65535, got {args.port}")
+        return 2
+    try:
+        session = open_bus_session(args)
+    except ValueError as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        return 2
+    with contextlib.ExitStack() as stack:
+        stack.callback(session.close)
+        try:
+            server = XpcServer(
+                session, args.bridge, args.host, args.port, args.getp_size, args.sim, args.prefix
+            )
+        except (LookupError, ValueError, RuntimeError) as exc:
+            console.print(f"[red]error:[/red] {exc}")
+            return 2
+        stack.callback(server.close)
+        stack.callback(stop_on_signals(server.stop))
+        host, port = server.address
+        console.print(
+            f"xpc: bridge {server.info.bridge} ({server.count} aircraft) on udp {host}:{port}"
+        )
+        server.serve()
+        counts = ", ".join(f"{v} {k}" for k, v in server.counts.items())
+        console.print(f"xpc: {counts}")
+    return 0
