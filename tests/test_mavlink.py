@@ -19,8 +19,16 @@ import pytest
 from agent.fly import Autopilot
 from agent.policy import load_policy
 from bridge.client import RemoteEnv
-from bridge.mavlink import MODE_AUTOPILOT, STREAMS, MavlinkAdapter, mav, mavutil
+from bridge.mavlink import (
+    MODE_AUTOPILOT,
+    STREAMS,
+    MavlinkAdapter,
+    mav,
+    mavutil,
+    read_signing_key,
+)
 from bridge.session import open_session
+from sim.cli import main
 from tests.bus import wait_until
 
 SHIPPED_POLICY = Path(__file__).parents[1] / "agent" / "policies" / "c172.pt"
@@ -260,16 +268,26 @@ def test_monitor_once_json_reports_the_vehicle(router_endpoint, hosted):
 
 
 @pytest.mark.parametrize(
-    ("args", "message"),
+    "args",
     [
-        (["mavlink", "--signing-key", "/nonexistent/key"], "error:"),
-        (["mavlink", "--out", "nosuchkind:1"], "error:"),
-        (["monitor", "--connect", "nosuchkind:1", "--once"], "error:"),
-        (["monitor", "--once", "--timeout", "-1"], "error:"),
+        ["mavlink", "--signing-key", "/nonexistent/key"],
+        ["mavlink", "--out", "nosuchkind:1"],
+        ["monitor", "--connect", "nosuchkind:1", "--once"],
+        ["monitor", "--once", "--timeout", "-1"],
     ],
 )
-def test_commands_reject_bad_input_with_a_clear_error(args, message):
-    result = subprocess.run(skybridge(*args), capture_output=True, text=True, timeout=60)
-    assert result.returncode == 2
-    assert message in result.stderr
-    assert "Traceback" not in result.stderr
+def test_commands_reject_bad_input_with_a_clear_error(args, capsys):
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "error:" in err
+    assert "Traceback" not in err
+
+
+def test_signing_key_file_is_32_bytes_or_64_hex_digits(tmp_path):
+    (tmp_path / "raw").write_bytes(KEY)
+    (tmp_path / "hex").write_text(KEY.hex() + "\n")
+    (tmp_path / "short").write_text("abcd")
+    assert read_signing_key(tmp_path / "raw") == KEY
+    assert read_signing_key(tmp_path / "hex") == KEY
+    with pytest.raises(ValueError, match="32 bytes"):
+        read_signing_key(tmp_path / "short")

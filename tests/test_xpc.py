@@ -1,0 +1,283 @@
+"""``skybridge xpc`` over real UDP on loopback, against a real-time bridge.
+
+The client below is written from the X-Plane Connect byte layouts (the plugin's v1.3 messages,
+as the research notes document them), not imported from any XPC client."""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import struct
+import threading
+import time
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from bridge.client import RemoteEnv
+from bridge.session import open_session
+from bridge.xpc import XpcServer
+from sim.cli import main
+from tests.bus import wait_until
+
+FT = 0.3048
+NO_CHANGE = -998.0
+
+
+class XpcClient:
+    """A minimal X-Plane Connect client: one UDP socket, replies read from it."""
+
+    def __init__(self, port: int, timeout: float = 2.0) -> None:
+        self.server = ("127.0.0.1", port)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(timeout)
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendto(data, self.server)
+
+    def receive(self) -> bytes:
+        return self.sock.recvfrom(65535)[0]
+
+    def pause(self, value: int) -> None:
+        self.send(struct.pack("<4sxB", b"SIMU", value))
+
+    def ctrl(self, pitch, roll, yaw, throttle, ac: int | None = 0) -> None:
+        """27 bytes (26 without the aircraft byte): gear -1 and flaps -998, unchanged."""
+        data = struct.pack("<4sxffffbf", b"CTRL", pitch, roll, yaw, throttle, -1, NO_CHANGE)
+        self.send(data if ac is None else data + struct.pack("<B", ac))
+
+    def getc(self, ac: int = 0) -> tuple:
+        self.send(struct.pack("<4sxB", b"GETC", ac))
+        reply = self.receive()
+        assert len(reply) == 31
+        return struct.unpack("<4sxffffbfBf", reply)[1:]
+
+    def posi(self, lat, lon, alt_m, pitch, roll, heading, ac: int = 0, legacy=False) -> None:
+        layout = "<4sxBfffffff" if legacy else "<4sxBdddffff"
+        self.send(struct.pack(layout, b"POSI", ac, lat, lon, alt_m, pitch, roll, heading, -1.0))
+
+    def getp(self, ac: int = 0) -> tuple:
+        self.send(struct.pack("<4sxB", b"GETP", ac))
+        reply = self.receive()
+        layout = {34: "<4sxBfffffff", 46: "<4sxBdddffff"}[len(reply)]
+        header, _gear_handle, *values = struct.unpack(layout, reply)
+        assert header == b"POSI"
+        return tuple(values)  # lat, lon, alt m, pitch, roll, heading, gear
+
+    def dref(self, name: str, values: list[float]) -> None:
+        encoded = name.encode()
+        body = struct.pack(f"<B{len(encoded)}sB{len(values)}f", len(encoded), encoded,
+                           len(values), *values)  # fmt: skip
+        self.send(b"DREF\0" + body)
+
+    def getd(self, names: list[str]) -> list[tuple[float, ...]]:
+        data = bytearray(struct.pack("<4sxB", b"GETD", len(names)))
+        for name in names:
+            data += struct.pack(f"<B{len(name)}s", len(name), name.encode())
+        self.send(bytes(data))
+        reply = self.receive()
+        assert reply[:4] == b"RESP"
+        rows, offset = [], 6
+        for _ in range(reply[5]):
+            count = reply[offset]
+            rows.append(struct.unpack_from(f"<{count}f", reply, offset + 1))
+            offset += 1 + 4 * count
+        assert offset == len(reply)
+        return rows
+
+    def text(self, message: str) -> None:
+        encoded = message.encode()
+        self.send(struct.pack(f"<4sxiiB{len(encoded)}s", b"TEXT", -1, -1, len(encoded), encoded))
+
+
+@contextlib.contextmanager
+def serving(router_endpoint, hosted, getp_size: int = 34):
+    """Two real-time aircraft on bridge ``xpc``, the adapter on a free port, a client, and a
+    probe that reads the bridge's own telemetry."""
+    hosted("xpc", 2, speed=2.0, variant="hold-trimmed", episode_s=900.0)
+    with contextlib.ExitStack() as stack:
+        session = open_session(connect=[router_endpoint])
+        stack.callback(session.close)
+        server = XpcServer(session, "xpc", port=0, getp_size=getp_size)
+        stack.callback(server.close)
+        thread = threading.Thread(target=server.serve)
+        thread.start()
+        stack.callback(thread.join, 5.0)
+        stack.callback(server.stop.set)
+        client = XpcClient(server.address[1])
+        stack.callback(client.close)
+        probes = [RemoteEnv("c172", "xpc", i, connect=[router_endpoint]) for i in (0, 1)]
+        for probe in probes:
+            stack.callback(probe.close)
+        assert wait_until(lambda: probes[1].telemetry(["time_s"])["time_s"] > 0.5)
+        yield server, client, probes, thread
+
+
+def test_reads_positions_controls_and_datarefs(router_endpoint, hosted):
+    with serving(router_endpoint, hosted) as (server, client, (probe, _), _):
+        lat, lon, alt_m, pitch, roll, heading, gear = client.getp(0)
+        record = probe.telemetry()
+        assert lat == pytest.approx(record["latitude_deg"], abs=0.01)
+        assert lon == pytest.approx(record["longitude_deg"], abs=0.01)
+        assert alt_m == pytest.approx(record["altitude_ft"] * FT, abs=15.0)
+        assert heading == pytest.approx(record["heading_true_deg"], abs=5.0)
+        assert pitch == pytest.approx(record["pitch_deg"], abs=5.0)
+        assert roll == pytest.approx(record["roll_deg"], abs=5.0)
+        assert gear == 1.0
+        names = [
+            "sim/flightmodel/position/elevation",
+            "sim/flightmodel/position/local_vz",
+            "sim/flightmodel/position/P",
+            "sim/flightmodel/engine/ENGN_running",
+            "sim/flightmodel2/gear/on_ground",
+            "sim/cockpit2/radios/indicators/gps_dme_distance_nm",  # not on the bus
+            "sim/test/test_float",
+        ]
+        elevation, local_vz, p, running, on_ground, dme, test = client.getd(names)
+        record = probe.telemetry()
+        assert elevation[0] == pytest.approx(record["altitude_ft"] * FT, abs=15.0)
+        assert local_vz[0] == pytest.approx(-record["velocity_north_fps"] * FT, abs=5.0)
+        assert local_vz[0] > 10.0  # flying 164 deg: southwards, X-Plane's +z
+        assert len(p) == 1
+        assert running == (1.0, *[0.0] * 7)
+        assert on_ground == (0.0, 0.0, 0.0)
+        assert dme == test == ()  # unknown: an empty row, as the plugin answers
+        assert client.getc(0) == (0.0, 0.0, 0.0, 0.5, 1, 0.0, 0, 0.0)  # the neutral controls
+        assert server.counts["malformed"] == 0
+
+
+def test_getp_answers_46_bytes_on_request(router_endpoint, hosted):
+    with serving(router_endpoint, hosted, getp_size=46) as (_, client, (probe, _), _):
+        client.send(struct.pack("<4sxB", b"GETP", 0))
+        reply = client.receive()
+        assert len(reply) == 46
+        lat = struct.unpack_from("<d", reply, 6)[0]
+        assert lat == pytest.approx(probe.telemetry(["latitude_deg"])["latitude_deg"], abs=0.01)
+
+
+def advancing(probe: RemoteEnv) -> bool:
+    """Whether the bridge moves this aircraft: its clock runs over 0.3 s of wall time."""
+    before = probe.telemetry(["time_s"])["time_s"]
+    time.sleep(0.3)
+    return probe.telemetry(["time_s"])["time_s"] > before
+
+
+def test_pauses_controls_and_places_the_aircraft(router_endpoint, hosted):
+    with serving(router_endpoint, hosted) as (server, client, (first, second), _):
+        client.pause(1)  # pause all
+        assert wait_until(lambda: not advancing(first) and not advancing(second), timeout=5)
+        client.pause(201)  # resume aircraft 1
+        assert wait_until(lambda: advancing(second), timeout=5)
+        assert not advancing(first)
+        client.pause(2)  # toggle all: 0 runs, 1 stops
+        assert wait_until(lambda: advancing(first) and not advancing(second), timeout=5)
+        client.pause(0)
+        assert wait_until(lambda: advancing(second), timeout=5)
+
+        # Full right roll and full throttle, pitch and yaw unchanged: the bridge's aircraft
+        # rolls right (CTRL order: pitch, roll, yaw, throttle).
+        client.ctrl(NO_CHANGE, 1.0, NO_CHANGE, 1.0)
+        assert wait_until(lambda: first.telemetry(["roll_deg"])["roll_deg"] > 30.0, timeout=10)
+        assert client.getc(0)[:4] == (0.0, 1.0, 0.0, 1.0)
+        assert second.telemetry(["roll_deg"])["roll_deg"] < 10.0  # aircraft 1 untouched
+        client.ctrl(NO_CHANGE, -1.0, NO_CHANGE, NO_CHANGE, ac=None)  # legacy 26 bytes
+        assert wait_until(lambda: first.telemetry(["roll_deg"])["roll_deg"] < 0.0, timeout=10)
+        assert client.getc(0)[:4] == (0.0, -1.0, 0.0, 1.0)
+
+        # POSI (46 bytes, doubles) places aircraft 1; the legacy 34-byte form moves only what
+        # it gives (-998 keeps).
+        client.posi(47.6, -122.2, 2000.0, 0.0, 0.0, 90.0, ac=1)
+        assert wait_until(
+            lambda: abs(second.telemetry(["altitude_ft"])["altitude_ft"] - 2000.0 / FT) < 50.0
+        )
+        record = second.telemetry()
+        assert record["latitude_deg"] == pytest.approx(47.6, abs=0.01)
+        assert record["longitude_deg"] == pytest.approx(-122.2, abs=0.01)
+        assert record["heading_true_deg"] == pytest.approx(90.0, abs=10.0)
+        lat, lon, alt_m, *_ = client.getp(1)
+        assert (lat, lon) == (pytest.approx(47.6, abs=0.01), pytest.approx(-122.2, abs=0.01))
+        assert alt_m == pytest.approx(second.telemetry()["altitude_ft"] * FT, abs=15.0)
+        client.posi(NO_CHANGE, NO_CHANGE, 1800.0, *[NO_CHANGE] * 3, ac=1, legacy=True)
+        assert wait_until(
+            lambda: abs(second.telemetry(["altitude_ft"])["altitude_ft"] - 1800.0 / FT) < 50.0
+        )
+        assert second.telemetry(["latitude_deg"])["latitude_deg"] == pytest.approx(47.6, abs=0.02)
+
+        # DREF writes the pause of each aircraft; GETD reads it back.
+        client.dref("sim/operation/override/override_planepath", [1.0, 0.0])
+        assert wait_until(lambda: not advancing(first), timeout=5)
+        assert client.getd(["sim/operation/override/override_planepath"])[0][:2] == (1.0, 0.0)
+        client.dref("sim/flightmodel/engine/ENGN_thro_override", [1.0])  # not on the bus
+        client.text("hello from XPC")
+        assert wait_until(lambda: server.last_text == "hello from XPC")
+        assert server.counts["ignored_drefs"] == 1
+        client.posi(95.0, 0.0, 1000.0, 0.0, 0.0, 0.0, ac=1)  # latitude out of range: refused
+        client.pause(105)  # no aircraft 5
+        assert wait_until(lambda: server.counts["rejected"] == 2)
+        assert server.counts["malformed"] == 0
+
+
+def test_conn_moves_the_replies_to_another_port(router_endpoint, hosted):
+    with serving(router_endpoint, hosted) as (_, client, _, _):
+        other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            other.bind(("127.0.0.1", 0))
+            other.settimeout(2.0)
+            client.send(struct.pack("<4sxH", b"CONN", other.getsockname()[1]))
+            assert other.recvfrom(64)[0][:4] == b"CONF"
+            client.send(struct.pack("<4sxB", b"GETP", 0))
+            assert len(other.recvfrom(64)[0]) == 34
+        finally:
+            other.close()
+
+
+HEADERS = [b"CONN", b"SIMU", b"CTRL", b"GETC", b"POSI", b"GETP", b"DREF", b"GETD", b"TEXT"]
+datagrams = st.one_of(
+    st.binary(max_size=80),
+    st.builds(lambda h, body: h + b"\0" + body, st.sampled_from(HEADERS), st.binary(max_size=60)),
+    # The exact lengths of the fixed messages, with random contents.
+    st.builds(
+        lambda h, n, body: h + b"\0" + body[:n],
+        st.sampled_from(HEADERS),
+        st.sampled_from([1, 2, 21, 22, 26, 29, 41]),
+        st.binary(min_size=41, max_size=41),
+    ),
+)
+
+
+def test_random_datagrams_never_stop_the_adapter(router_endpoint, hosted):
+    with serving(router_endpoint, hosted) as (server, client, _, thread):
+        fuzzer = XpcClient(server.address[1])
+        sent = 0
+
+        @settings(max_examples=200, deadline=None, suppress_health_check=list(HealthCheck))
+        @given(datagrams)
+        def send_one(datagram: bytes) -> None:
+            nonlocal sent
+            fuzzer.send(datagram)
+            sent += 1
+
+        try:
+            send_one()
+        finally:
+            fuzzer.close()
+        assert wait_until(lambda: sum(server.counts[k] for k in COUNTED) >= sent, timeout=20)
+        assert thread.is_alive()
+        assert server.counts["malformed"] > 0
+        assert len(client.getp(0)) == 7  # still answering
+
+
+COUNTED = ("handled", "malformed", "rejected", "unsupported")
+
+
+def test_xpc_command_rejects_bad_input(capsys):
+    assert main(["xpc", "--port", "70000"]) == 2
+    assert "error:" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        main(["xpc", "--getp-size", "40"])
+    assert exit_info.value.code == 2
