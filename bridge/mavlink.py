@@ -72,6 +72,7 @@ from bridge.protocol import (
     decode,
     encode,
 )
+from sim.fdm import M_PER_FT, MPS_PER_KT
 
 os.environ.setdefault("MAVLINK20", "1")  # pymavlink picks the wire version at import
 from pymavlink import mavutil
@@ -81,8 +82,6 @@ mavutil.set_dialect(DIALECT)
 mav = mavutil.mavlink
 
 DEFAULT_OUT = "udpout:127.0.0.1:14550"
-FT = 0.3048  # metres per foot
-KT = 0.514444  # m/s per knot
 
 # HEARTBEAT custom_mode values.
 MODE_MANUAL, MODE_AUTOPILOT, MODE_PAUSED = 0, 1, 2
@@ -447,11 +446,11 @@ class MavlinkAdapter:
             self._boot_ms(),
             round(t["latitude_deg"] * 1e7),
             round(t["longitude_deg"] * 1e7),
-            round(t["altitude_ft"] * FT * 1000),
-            round((t["altitude_ft"] - home_ft) * FT * 1000),
-            _cm_s(t["velocity_north_fps"] * FT),
-            _cm_s(t["velocity_east_fps"] * FT),
-            _cm_s(t["velocity_down_fps"] * FT),
+            round(t["altitude_ft"] * M_PER_FT * 1000),
+            round((t["altitude_ft"] - home_ft) * M_PER_FT * 1000),
+            _cm_s(t["velocity_north_fps"] * M_PER_FT),
+            _cm_s(t["velocity_east_fps"] * M_PER_FT),
+            _cm_s(t["velocity_down_fps"] * M_PER_FT),
             round(t["heading_true_deg"] * 100) % 36000,
         )
 
@@ -463,10 +462,10 @@ class MavlinkAdapter:
             mav.GPS_FIX_TYPE_3D_FIX,
             round(t["latitude_deg"] * 1e7),
             round(t["longitude_deg"] * 1e7),
-            round(t["altitude_ft"] * FT * 1000),
+            round(t["altitude_ft"] * M_PER_FT * 1000),
             100,  # HDOP 1.0
             100,
-            min(0xFFFE, round(t["groundspeed_kts"] * KT * 100)),
+            min(0xFFFE, round(t["groundspeed_kts"] * MPS_PER_KT * 100)),
             round(track * 100) % 36000,
             12,
         )
@@ -474,20 +473,20 @@ class MavlinkAdapter:
     def _vfr_hud(self, vehicle: Vehicle) -> None:
         t = vehicle.telemetry
         self._as(vehicle).vfr_hud_send(
-            t["airspeed_kcas"] * KT,
-            t["groundspeed_kts"] * KT,
+            t["airspeed_kcas"] * MPS_PER_KT,
+            t["groundspeed_kts"] * MPS_PER_KT,
             round(t["heading_true_deg"]) % 360,
             round(100 * min(1.0, max(0.0, t["throttle"]))),
-            t["altitude_ft"] * FT,
-            t["vertical_speed_fpm"] * FT / 60.0,
+            t["altitude_ft"] * M_PER_FT,
+            t["vertical_speed_fpm"] * M_PER_FT / 60.0,
         )
 
     def _home_position(self, vehicle: Vehicle) -> None:
         lat, lon, alt_ft = vehicle.home or (0.0, 0.0, 0.0)
+        altitude_mm = round(alt_ft * M_PER_FT * 1000)
         self._as(vehicle).home_position_send(
-            round(lat * 1e7), round(lon * 1e7), round(alt_ft * FT * 1000), 0, 0, 0, [1, 0, 0, 0],
-            0, 0, 0,
-        )  # fmt: skip
+            round(lat * 1e7), round(lon * 1e7), altitude_mm, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0
+        )
 
     def _autopilot_version(self, vehicle: Vehicle) -> None:
         agent = self.agent_of(vehicle)
@@ -588,9 +587,9 @@ class MavlinkAdapter:
         if frame in _RELATIVE_FRAMES:
             if vehicle.home is None:
                 return "no home position yet"
-            altitude_ft = altitude_m / FT + vehicle.home[2]
+            altitude_ft = altitude_m / M_PER_FT + vehicle.home[2]
         elif frame in _AMSL_FRAMES:
-            altitude_ft = altitude_m / FT
+            altitude_ft = altitude_m / M_PER_FT
         else:
             return f"altitude frame {frame}: use 0 (AMSL) or 3 (relative)"
         target["altitude_ft"] = altitude_ft

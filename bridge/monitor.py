@@ -27,7 +27,8 @@ from rich.live import Live
 from rich.table import Table
 
 from bridge.cli import stop_on_signals
-from bridge.mavlink import DIALECT, FT, KT, MODE_NAMES, PARAMETERS, mav, mavutil
+from bridge.mavlink import DIALECT, MODE_NAMES, PARAMETERS, mav, mavutil
+from sim.fdm import M_PER_FT, MPS_PER_KT
 
 DEFAULT_CONNECT = "udpin:0.0.0.0:14550"
 GCS_SYSTEM, GCS_COMPONENT = 255, mav.MAV_COMP_ID_MISSIONPLANNER
@@ -86,9 +87,9 @@ class Track:
             "heading_deg": None if position is None else position.hdg / 100,
             "latitude_deg": None if position is None else position.lat / 1e7,
             "longitude_deg": None if position is None else position.lon / 1e7,
-            "altitude_ft": None if position is None else position.alt / 1000 / FT,
-            "airspeed_kts": None if hud is None else hud.airspeed / KT,
-            "climb_fpm": None if hud is None else hud.climb / FT * 60,
+            "altitude_ft": None if position is None else position.alt / 1000 / M_PER_FT,
+            "airspeed_kts": None if hud is None else hud.airspeed / MPS_PER_KT,
+            "climb_fpm": None if hud is None else hud.climb / M_PER_FT * 60,
             "throttle_pct": None if hud is None else hud.throttle,
             "target_heading_deg": self.params.get("TGT_HDG_DEG"),
             "target_altitude_ft": self.params.get("TGT_ALT_FT"),

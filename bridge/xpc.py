@@ -65,10 +65,9 @@ from bridge.protocol import (
     decode,
     encode,
 )
+from sim.fdm import M_PER_FT, MPS_PER_KT
 
 DEFAULT_PORT = 49009
-FT = 0.3048  # metres per foot
-KT = 0.514444  # m/s per knot
 SENTINEL = -998.0
 MAX_AIRCRAFT = 20  # the plugin's multiplayer tables
 
@@ -77,8 +76,8 @@ Telemetry = dict[str, Any]
 DATAREFS: dict[str, Callable[[Telemetry], list[float]]] = {
     "sim/flightmodel/position/latitude": lambda t: [t["latitude_deg"]],
     "sim/flightmodel/position/longitude": lambda t: [t["longitude_deg"]],
-    "sim/flightmodel/position/elevation": lambda t: [t["altitude_ft"] * FT],
-    "sim/flightmodel/position/y_agl": lambda t: [t["altitude_agl_ft"] * FT],
+    "sim/flightmodel/position/elevation": lambda t: [t["altitude_ft"] * M_PER_FT],
+    "sim/flightmodel/position/y_agl": lambda t: [t["altitude_agl_ft"] * M_PER_FT],
     "sim/flightmodel/position/theta": lambda t: [t["pitch_deg"]],
     "sim/flightmodel/position/phi": lambda t: [t["roll_deg"]],
     "sim/flightmodel/position/psi": lambda t: [t["heading_true_deg"]],
@@ -89,14 +88,14 @@ DATAREFS: dict[str, Callable[[Telemetry], list[float]]] = {
     "sim/flightmodel/position/Q": lambda t: [t["pitch_rate_dps"]],
     "sim/flightmodel/position/R": lambda t: [t["yaw_rate_dps"]],
     # X-Plane's local frame: x east, y up, z south (m/s).
-    "sim/flightmodel/position/local_vx": lambda t: [t["velocity_east_fps"] * FT],
-    "sim/flightmodel/position/local_vy": lambda t: [-t["velocity_down_fps"] * FT],
-    "sim/flightmodel/position/local_vz": lambda t: [-t["velocity_north_fps"] * FT],
+    "sim/flightmodel/position/local_vx": lambda t: [t["velocity_east_fps"] * M_PER_FT],
+    "sim/flightmodel/position/local_vy": lambda t: [-t["velocity_down_fps"] * M_PER_FT],
+    "sim/flightmodel/position/local_vz": lambda t: [-t["velocity_north_fps"] * M_PER_FT],
     "sim/flightmodel/position/indicated_airspeed": lambda t: [t["airspeed_kcas"]],
-    "sim/flightmodel/position/true_airspeed": lambda t: [t["airspeed_ktas"] * KT],
-    "sim/flightmodel/position/groundspeed": lambda t: [t["groundspeed_kts"] * KT],
+    "sim/flightmodel/position/true_airspeed": lambda t: [t["airspeed_ktas"] * MPS_PER_KT],
+    "sim/flightmodel/position/groundspeed": lambda t: [t["groundspeed_kts"] * MPS_PER_KT],
     "sim/flightmodel/position/vh_ind_fpm": lambda t: [t["vertical_speed_fpm"]],
-    "sim/flightmodel/position/vh_ind": lambda t: [t["vertical_speed_fpm"] * FT / 60],
+    "sim/flightmodel/position/vh_ind": lambda t: [t["vertical_speed_fpm"] * M_PER_FT / 60],
     "sim/flightmodel/position/alpha": lambda t: [t["alpha_deg"]],
     "sim/flightmodel/position/beta": lambda t: [t["beta_deg"]],
     "sim/flightmodel/misc/h_ind": lambda t: [t["altitude_ft"]],
@@ -350,7 +349,7 @@ class XpcServer:
             for name, value in (
                 ("latitude_deg", lat),
                 ("longitude_deg", lon),
-                ("altitude_ft", alt_m / FT),
+                ("altitude_ft", alt_m / M_PER_FT),
                 ("pitch_deg", pitch),
                 ("roll_deg", roll),
                 ("heading_deg", heading % 360.0),
@@ -368,7 +367,7 @@ class XpcServer:
         t = self._telemetry(data[5], list(_GETP_FIELDS))
         lat, lon, alt_ft, pitch, roll, heading = (t[f] for f in _GETP_FIELDS)
         # Byte 5 is the gear handle (down: 1), as the plugin sends it; gear deploy 1.0.
-        return self.getp.pack(b"POSI", 1, lat, lon, alt_ft * FT, pitch, roll, heading, 1.0)
+        return self.getp.pack(b"POSI", 1, lat, lon, alt_ft * M_PER_FT, pitch, roll, heading, 1.0)
 
     def _dref(self, data: bytes, source: tuple[str, int]) -> None:
         writes = list(_rows(data, 5, with_values=True))

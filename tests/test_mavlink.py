@@ -29,10 +29,11 @@ from bridge.mavlink import (
 )
 from bridge.session import open_session
 from sim.cli import main
+from sim.fdm import M_PER_FT as FT
 from tests.bus import wait_until
 
 SHIPPED_POLICY = Path(__file__).parents[1] / "agent" / "policies" / "c172.pt"
-FT = 0.3048
+
 KEY = bytes(range(32))
 
 

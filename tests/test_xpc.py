@@ -19,9 +19,9 @@ from bridge.client import RemoteEnv
 from bridge.session import open_session
 from bridge.xpc import XpcServer
 from sim.cli import main
+from sim.fdm import M_PER_FT as FT
 from tests.bus import wait_until
 
-FT = 0.3048
 NO_CHANGE = -998.0
 
 
