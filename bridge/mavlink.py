@@ -25,7 +25,8 @@ rates with ``MAV_CMD_SET_MESSAGE_INTERVAL`` or ``REQUEST_DATA_STREAM``.
 
 QGroundControl's connect sequence is answered without timeouts: ``AUTOPILOT_VERSION``, the
 parameter protocol over :data:`PARAMETERS`, the mission protocol (``MISSION_COUNT`` 0) and
-``COMMAND_ACK UNSUPPORTED`` for what the vehicle does not do. Target commands
+``COMMAND_ACK UNSUPPORTED`` for what the vehicle does not do. ``DO_SET_MODE`` to custom mode
+PAUSED (2) pauses the aircraft on its bridge, to MANUAL or AUTOPILOT releases it. Target commands
 (``DO_CHANGE_ALTITUDE``, ``DO_REPOSITION`` altitude and yaw, ``GUIDED_CHANGE_HEADING`` /
 ``_ALTITUDE``, and writes of the ``TGT_*`` parameters) become an ``AgentTarget`` put on the
 target key of the agent flying that aircraft (found from its ``AgentStatus``), acknowledged
@@ -35,7 +36,7 @@ so speed commands (``DO_CHANGE_SPEED``, ``GUIDED_CHANGE_SPEED``) are denied too.
 
 With ``--signing-key FILE`` (32 bytes, or 64 hex digits) every message sent is signed, and
 every received message but a GCS ``HEARTBEAT`` must carry a valid signature: the others are
-rejected and counted (:attr:`MavlinkAdapter.counts`).
+rejected and counted (:attr:`MavlinkAdapter.rejected_signatures`).
 """
 
 from __future__ import annotations
@@ -67,6 +68,8 @@ from bridge.protocol import (
     GetReply,
     GetRequest,
     Keys,
+    PauseReply,
+    PauseRequest,
     ProtocolError,
     State,
     decode,
@@ -185,6 +188,7 @@ class Vehicle:
     home: tuple[float, float, float] | None = None  # lat, lon, altitude ft
     intervals: dict[int, float] = field(default_factory=lambda: dict(STREAMS))
     due: dict[int, float] = field(default_factory=dict)
+    seq: int = 0  # the next MAVLink sequence number
 
     def update(self, telemetry: dict[str, Any], episode: int | None = None) -> None:
         self.telemetry = telemetry
@@ -230,6 +234,7 @@ class MavlinkAdapter:
         self._agents: dict[tuple[str, int], tuple[AgentStatus, float]] = {}
         self._live_agents: set[str] = set()
         self._inbox: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
+        self._speaker: Vehicle | None = None  # the vehicle the encoder last spoke as
         self._after_ack: list[Callable[[], None]] = []  # what a command sends once acknowledged
         self.counts = {"commands": 0, "accepted": 0, "denied": 0, "unsupported": 0, "bad": 0}
         self.stop = threading.Event()
@@ -282,8 +287,12 @@ class MavlinkAdapter:
                 select.select([self.conn.port], [], [], timeout)
 
     def _drain_bus(self) -> None:
+        items = []
         while not self._inbox.empty():
-            kind, sample = self._inbox.get()
+            items.append(self._inbox.get())
+        # Instances that appear together get their system ids in (bridge, index) order.
+        items.sort(key=lambda item: str(item[1].key_expr) if item[0] == "token" else "~")
+        for kind, sample in items:
             try:
                 getattr(self, f"_on_{kind}")(sample)
             except (ProtocolError, ValueError, KeyError):
@@ -357,9 +366,15 @@ class MavlinkAdapter:
     # -- sending --------------------------------------------------------------------------------
 
     def _as(self, vehicle: Vehicle) -> Any:
-        """The MAVLink encoder, speaking as ``vehicle``."""
-        self.conn.mav.srcSystem, self.conn.mav.srcComponent = vehicle.sysid, 1
-        return self.conn.mav
+        """The MAVLink encoder, speaking as ``vehicle`` (with its own sequence numbers, from
+        which a GCS counts lost messages)."""
+        encoder = self.conn.mav
+        if self._speaker is not vehicle:
+            if self._speaker is not None:
+                self._speaker.seq = encoder.seq
+            encoder.seq, self._speaker = vehicle.seq, vehicle
+        encoder.srcSystem, encoder.srcComponent = vehicle.sysid, 1
+        return encoder
 
     def _send_due(self, vehicle: Vehicle, now: float) -> float:
         """Send the streams that are due; return when the next one is."""
@@ -623,6 +638,8 @@ class MavlinkAdapter:
             us = -1 if interval <= 0 else round(interval * 1e6)
             self._after_ack.append(lambda: self._as(vehicle).message_interval_send(int(p[0]), us))
             return mav.MAV_RESULT_ACCEPTED
+        if command == mav.MAV_CMD_DO_SET_MODE:
+            return self._set_mode(vehicle, int(p[1]))
         if command == mav.MAV_CMD_REQUEST_MESSAGE:
             return self._request(vehicle, int(p[0]))
         if command == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
@@ -630,6 +647,19 @@ class MavlinkAdapter:
         if command == mav.MAV_CMD_GET_HOME_POSITION:
             return self._request(vehicle, mav.MAVLINK_MSG_ID_HOME_POSITION)
         return mav.MAV_RESULT_UNSUPPORTED
+
+    def _set_mode(self, vehicle: Vehicle, mode: int) -> int:
+        """PAUSED pauses the aircraft on its bridge; the others release it (what flies it
+        then is whoever flies it: the mode follows)."""
+        if mode not in MODE_NAMES:
+            return mav.MAV_RESULT_DENIED
+        key = Keys(self.sim, vehicle.bridge, self.prefix).instance_verb(vehicle.instance, "pause")
+        request = PauseRequest(paused=mode == MODE_PAUSED)
+        reply = self.bus.query_all([(vehicle.bridge, key, request)], PauseReply, True)[0]
+        if not isinstance(reply, PauseReply):
+            return mav.MAV_RESULT_FAILED
+        vehicle.paused = reply.paused[0]
+        return mav.MAV_RESULT_ACCEPTED
 
     def _request(self, vehicle: Vehicle, msg_id: int) -> int:
         """Send message ``msg_id`` once, after the acknowledgement."""

@@ -4,6 +4,7 @@ station talks to the adapter, which talks to a real-time bridge flown by the shi
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import math
 import socket
@@ -15,18 +16,22 @@ from collections import defaultdict
 from pathlib import Path
 
 import pytest
+from rich.console import Console
 
 from agent.fly import Autopilot
 from agent.policy import load_policy
 from bridge.client import RemoteEnv
 from bridge.mavlink import (
     MODE_AUTOPILOT,
+    MODE_MANUAL,
+    MODE_PAUSED,
     STREAMS,
     MavlinkAdapter,
     mav,
     mavutil,
     read_signing_key,
 )
+from bridge.monitor import table
 from bridge.session import open_session
 from sim.cli import main
 from sim.fdm import M_PER_FT as FT
@@ -52,9 +57,10 @@ def ground_station(port: int):
 
 @contextlib.contextmanager
 def flying(router_endpoint, hosted, signing_key=None, adapter=True):
-    """A real-time bridge ``mav`` (speed 1) flown by the shipped policy, the MAVLink adapter
-    sending to a fresh loopback port, and a ground station listening there."""
-    hosted("mav", 1, speed=1.0, variant="hold-trimmed", episode_s=900.0)
+    """A real-time bridge ``mav`` (speed 1) with two aircraft, the first flown by the shipped
+    policy, the MAVLink adapter sending to a fresh loopback port, and a ground station
+    listening there."""
+    hosted("mav", 2, speed=1.0, variant="hold-trimmed", episode_s=900.0)
     with contextlib.ExitStack() as stack:
         session = open_session(connect=[router_endpoint])
         stack.callback(session.close)
@@ -99,9 +105,9 @@ def rates(gcs, seconds: float) -> dict[str, float]:
     return {kind: (len(t) - 1) / (t[-1] - t[0]) for kind, t in times.items() if len(t) > 2}
 
 
-def command(gcs, cmd: int, *params: float, timeout: float = 5.0):
+def command(gcs, cmd: int, *params: float, timeout: float = 5.0, sysid: int = 1):
     params = (*params, *[0.0] * (7 - len(params)))
-    gcs.mav.command_long_send(1, 1, cmd, 0, *params)
+    gcs.mav.command_long_send(sysid, 1, cmd, 0, *params)
     return receive(gcs, "COMMAND_ACK", timeout, command=cmd)
 
 
@@ -180,7 +186,20 @@ def test_answers_the_qgroundcontrol_connect_sequence(router_endpoint, hosted):
             assert ack.result == mav.MAV_RESULT_DENIED  # goto a position: not a target here
         finally:
             probe.close()
-        assert vehicle.counts["denied"] == 3
+        # The second aircraft is vehicle 2; no autopilot flies it.
+        receive(gcs, "HEARTBEAT", custom_mode=MODE_MANUAL)
+        ack = command(gcs, mav.MAV_CMD_DO_CHANGE_ALTITUDE, 5900 * FT, 0, sysid=2)
+        assert ack.result == mav.MAV_RESULT_DENIED
+        assert ack.get_srcSystem() == 2
+        assert "no autopilot" in receive(gcs, "STATUSTEXT").text
+        # DO_SET_MODE PAUSED pauses the aircraft on its bridge; AUTOPILOT releases it.
+        ack = command(gcs, mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 2)
+        assert ack.result == mav.MAV_RESULT_ACCEPTED
+        receive(gcs, "HEARTBEAT", custom_mode=MODE_PAUSED)
+        ack = command(gcs, mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 1)
+        assert ack.result == mav.MAV_RESULT_ACCEPTED
+        receive(gcs, "HEARTBEAT", custom_mode=MODE_AUTOPILOT)
+        assert vehicle.counts["denied"] == 4
         assert vehicle.counts["unsupported"] == 1
 
 
@@ -256,8 +275,11 @@ def test_monitor_once_json_reports_the_vehicle(router_endpoint, hosted):
             _, adapter_err = adapter.communicate(timeout=10)
         assert monitor.returncode == 0, monitor.stderr
         assert adapter.returncode == 0, adapter_err
-        (vehicle,) = json.loads(monitor.stdout)["vehicles"]
-        assert vehicle["sysid"] == 1
+        records = json.loads(monitor.stdout)["vehicles"]
+        vehicle, idle = records
+        assert (vehicle["sysid"], idle["sysid"]) == (1, 2)  # instances 0 and 1
+        assert idle["mode"] == "manual"
+        assert idle["autopilot_engaged"] is False
         assert vehicle["mode"] == "autopilot"
         assert vehicle["armed"] is True
         assert vehicle["altitude_ft"] == pytest.approx(6000.0, abs=100.0)
@@ -266,6 +288,12 @@ def test_monitor_once_json_reports_the_vehicle(router_endpoint, hosted):
         assert 50.0 < vehicle["airspeed_kts"] < 150.0
         assert vehicle["link"]["heartbeats"] >= 1
         assert 0.0 <= vehicle["link"]["loss_pct"] <= 5.0
+        screen = Console(file=io.StringIO(), width=200)
+        screen.print(table(records))  # the live view's table, from the same records
+        rows = [line for line in screen.file.getvalue().splitlines() if "autopilot" in line]
+        assert len(rows) == 1
+        assert f"{vehicle['altitude_ft']:.0f}" in rows[0]
+        assert "manual" in screen.file.getvalue()
 
 
 @pytest.mark.parametrize(
