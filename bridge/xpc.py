@@ -117,6 +117,8 @@ DATAREFS: dict[str, Callable[[Telemetry], list[float]]] = {
     "sim/cockpit/switches/gear_handle_status": lambda t: [1.0],  # fixed gear, always down
     "sim/flightmodel/controls/flaprqst": lambda t: [0.0],  # no flaps on the bus
     "sim/flightmodel/controls/sbrkrqst": lambda t: [0.0],
+    # No flight plan on the bus, so no GPS destination (the gym env reads this every step).
+    "sim/cockpit2/radios/indicators/gps_dme_distance_nm": lambda t: [0.0],
 }
 # The held controls (XPC order and units), readable and writable.
 CONTROL_DATAREFS = {

@@ -135,8 +135,8 @@ def test_reads_positions_controls_and_datarefs(router_endpoint, hosted):
             "sim/flightmodel/position/P",
             "sim/flightmodel/engine/ENGN_running",
             "sim/flightmodel2/gear/on_ground",
-            "sim/cockpit2/radios/indicators/gps_dme_distance_nm",  # not on the bus
-            "sim/test/test_float",
+            "sim/cockpit2/radios/indicators/gps_dme_distance_nm",  # no flight plan: 0
+            "sim/test/test_float",  # unknown
         ]
         elevation, local_vz, p, running, on_ground, dme, test = client.getd(names)
         record = probe.telemetry()
@@ -146,7 +146,8 @@ def test_reads_positions_controls_and_datarefs(router_endpoint, hosted):
         assert len(p) == 1
         assert running == (1.0, *[0.0] * 7)
         assert on_ground == (0.0, 0.0, 0.0)
-        assert dme == test == ()  # unknown: an empty row, as the plugin answers
+        assert dme == (0.0,)
+        assert test == ()  # unknown: an empty row, as the plugin answers
         assert client.getc(0) == (0.0, 0.0, 0.0, 0.5, 1, 0.0, 0, 0.0)  # the neutral controls
         assert server.counts["malformed"] == 0
 
