@@ -47,6 +47,7 @@ import math
 import os
 import queue
 import select
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -127,6 +128,7 @@ CAPABILITIES = (
 _RELATIVE_FRAMES = {mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
 _AMSL_FRAMES = {mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT}
 UNSIGNED_ALLOWED = frozenset({mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_RADIO_STATUS})
+MIN_INTERVAL_S = 0.01  # streams run at most at 100 Hz
 AGENT_LOST_S = 3.0  # an autopilot silent this long no longer flies its aircraft
 
 
@@ -298,13 +300,9 @@ class MavlinkAdapter:
             except (ProtocolError, ValueError, KeyError):
                 self.counts["bad"] += 1
 
-    @staticmethod
-    def _instance_of(key: str, tail: int) -> tuple[str, int]:
-        parts = key.split("/")
-        return parts[-1 - tail - 1], int(parts[-1 - tail])
-
     def _on_token(self, sample: zenoh.Sample) -> None:
-        key = self._instance_of(str(sample.key_expr), 0)
+        *_, bridge, index = str(sample.key_expr).split("/")
+        key = (bridge, int(index))
         if sample.kind == zenoh.SampleKind.DELETE:
             self.vehicles.pop(key, None)
             return
@@ -397,7 +395,11 @@ class MavlinkAdapter:
         sender = self._senders().get(msg_id)
         if sender is None or (msg_id != mav.MAVLINK_MSG_ID_HEARTBEAT and not vehicle.telemetry):
             return False
-        sender(vehicle)
+        try:
+            sender(vehicle)
+        except (KeyError, TypeError, ValueError, struct.error):  # a sim without these fields
+            self.counts["bad"] += 1
+            return False
         return True
 
     def _senders(self) -> dict[int, Callable[[Vehicle], None]]:
@@ -544,7 +546,10 @@ class MavlinkAdapter:
             target = getattr(msg, "target_system", 0)
             for vehicle in list(self.vehicles.values()):
                 if target in (0, vehicle.sysid):
-                    handler(vehicle, msg)
+                    try:
+                        handler(vehicle, msg)
+                    except (ValueError, OverflowError, TypeError, struct.error):
+                        self.counts["bad"] += 1
 
     def _handle_command_long(self, vehicle: Vehicle, msg: Any) -> None:
         params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6)
@@ -560,6 +565,15 @@ class MavlinkAdapter:
         self, vehicle: Vehicle, msg: Any, command: int, p: tuple[float, ...], frame: int | None
     ) -> None:
         self.counts["commands"] += 1
+        try:
+            self._command_or_raise(vehicle, msg, command, p, frame)
+        except (ValueError, OverflowError):  # a NaN or infinite parameter where a number is due
+            self._after_ack.clear()
+            self._ack(vehicle, msg, command, mav.MAV_RESULT_DENIED)
+
+    def _command_or_raise(
+        self, vehicle: Vehicle, msg: Any, command: int, p: tuple[float, ...], frame: int | None
+    ) -> None:
         target: dict[str, float] = {}
         reason: str | None = None
         if command == mav.MAV_CMD_DO_CHANGE_ALTITUDE:
@@ -625,6 +639,8 @@ class MavlinkAdapter:
             msg_id, interval_us = int(p[0]), p[1]
             if msg_id not in STREAMS:
                 return mav.MAV_RESULT_UNSUPPORTED
+            if 0 < interval_us < MIN_INTERVAL_S * 1e6 or not math.isfinite(interval_us):
+                return mav.MAV_RESULT_DENIED
             if interval_us == 0:
                 vehicle.intervals[msg_id] = STREAMS[msg_id]
             else:
@@ -671,7 +687,8 @@ class MavlinkAdapter:
     def _handle_request_data_stream(self, vehicle: Vehicle, msg: Any) -> None:
         for msg_id in DATA_STREAMS.get(msg.req_stream_id, ()):
             on = msg.start_stop and msg.req_message_rate > 0
-            vehicle.intervals[msg_id] = 1.0 / msg.req_message_rate if on else -1.0
+            rate = min(msg.req_message_rate, 1.0 / MIN_INTERVAL_S)
+            vehicle.intervals[msg_id] = 1.0 / rate if on else -1.0
             vehicle.due[msg_id] = time.monotonic()
 
     def _handle_param_request_list(self, vehicle: Vehicle, msg: Any) -> None:

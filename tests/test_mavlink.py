@@ -165,6 +165,10 @@ def test_answers_the_qgroundcontrol_connect_sequence(router_endpoint, hosted):
         assert receive(gcs, "MISSION_COUNT").count == 0
         ack = command(gcs, mav.MAV_CMD_NAV_TAKEOFF)
         assert ack.result == mav.MAV_RESULT_UNSUPPORTED
+        ack = command(gcs, mav.MAV_CMD_SET_MESSAGE_INTERVAL, math.nan, 1e5)  # a NaN message id
+        assert ack.result == mav.MAV_RESULT_DENIED
+        ack = command(gcs, mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_ATTITUDE, 10)
+        assert ack.result == mav.MAV_RESULT_DENIED  # 100 kHz: faster than streams go
         # Out of the envelope, or not a target the policy flies: denied, with the reason.
         ack = command(gcs, mav.MAV_CMD_DO_CHANGE_ALTITUDE, 30_000 * FT, mav.MAV_FRAME_GLOBAL)
         assert ack.result == mav.MAV_RESULT_DENIED
@@ -199,7 +203,7 @@ def test_answers_the_qgroundcontrol_connect_sequence(router_endpoint, hosted):
         ack = command(gcs, mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 1)
         assert ack.result == mav.MAV_RESULT_ACCEPTED
         receive(gcs, "HEARTBEAT", custom_mode=MODE_AUTOPILOT)
-        assert vehicle.counts["denied"] == 4
+        assert vehicle.counts["denied"] == 6
         assert vehicle.counts["unsupported"] == 1
 
 
