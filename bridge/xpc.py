@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import math
 import socket
 import struct
@@ -67,6 +68,7 @@ from bridge.protocol import (
 )
 from sim.fdm import M_PER_FT, MPS_PER_KT
 
+log = logging.getLogger(__name__)
 DEFAULT_PORT = 49009
 SENTINEL = -998.0
 MAX_AIRCRAFT = 20  # the plugin's multiplayer tables
@@ -207,6 +209,7 @@ class XpcServer:
             "rejected": 0,
             "unsupported": 0,
             "ignored_drefs": 0,
+            "errors": 0,
         }
         self.last_text = ""
         self.stop = threading.Event()
@@ -267,6 +270,10 @@ class XpcServer:
             return None
         except (Rejected, BridgeRejected, BridgeError, BridgeLost, TimeoutError):
             self.counts["rejected"] += 1
+            return None
+        except Exception:  # a bug, not bad input: log it and keep serving, as the bridge does
+            log.exception("XPC datagram %r from %s failed", data[:64], source)
+            self.counts["errors"] += 1
             return None
         self.counts["handled"] += 1
         return reply

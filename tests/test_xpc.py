@@ -270,10 +270,11 @@ def test_random_datagrams_never_stop_the_adapter(router_endpoint, hosted):
         assert wait_until(lambda: sum(server.counts[k] for k in COUNTED) >= sent, timeout=20)
         assert thread.is_alive()
         assert server.counts["malformed"] > 0
+        assert server.counts["errors"] == 0  # every datagram was handled or refused cleanly
         assert len(client.getp(0)) == 7  # still answering
 
 
-COUNTED = ("handled", "malformed", "rejected", "unsupported")
+COUNTED = ("handled", "malformed", "rejected", "unsupported", "errors")
 
 
 def test_xpc_command_rejects_bad_input(capsys):
