@@ -24,8 +24,9 @@ vehicle appears); a paused or idle aircraft keeps streaming its last state. A GC
 rates with ``MAV_CMD_SET_MESSAGE_INTERVAL`` or ``REQUEST_DATA_STREAM``.
 
 QGroundControl's connect sequence is answered without timeouts: ``AUTOPILOT_VERSION``, the
-parameter protocol over :data:`PARAMETERS`, the mission protocol (``MISSION_COUNT`` 0) and
-``COMMAND_ACK UNSUPPORTED`` for what the vehicle does not do. ``DO_SET_MODE`` to custom mode
+parameter protocol over :data:`PARAMETERS`, the mission protocol (``MISSION_COUNT`` 0), a NAK
+to every MAVLink FTP request (there are no files) and ``COMMAND_ACK UNSUPPORTED`` for what the
+vehicle does not do. ``DO_SET_MODE`` to custom mode
 PAUSED (2) pauses the aircraft on its bridge, to MANUAL or AUTOPILOT releases it. Target commands
 (``DO_CHANGE_ALTITUDE``, ``DO_REPOSITION`` altitude and yaw, ``GUIDED_CHANGE_HEADING`` /
 ``_ALTITUDE``, and writes of the ``TGT_*`` parameters) become an ``AgentTarget`` put on the
@@ -128,6 +129,7 @@ CAPABILITIES = (
 _RELATIVE_FRAMES = {mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
 _AMSL_FRAMES = {mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT}
 UNSIGNED_ALLOWED = frozenset({mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_RADIO_STATUS})
+FTP_NAK, FTP_ERR_FILE_NOT_FOUND = 129, 10  # MAVLink FTP opcode and error code
 MIN_INTERVAL_S = 0.01  # streams run at most at 100 Hz
 AGENT_LOST_S = 3.0  # an autopilot silent this long no longer flies its aircraft
 
@@ -438,9 +440,11 @@ class MavlinkAdapter:
             | mav.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
             | mav.MAV_SYS_STATUS_SENSOR_GPS
         )
+        # The geofence health bit is set without a fence, as ArduPilot does: "no breach".
+        health = sensors | mav.MAV_SYS_STATUS_GEOFENCE
         # No battery on a simulated fuel engine: UINT16_MAX / -1 mean "not measured".
         self._as(vehicle).sys_status_send(
-            sensors, sensors, sensors, 0, 0xFFFF, -1, -1, 0, 0, 0, 0, 0, 0
+            sensors, sensors, health, 0, 0xFFFF, -1, -1, 0, 0, 0, 0, 0, 0
         )
 
     def _attitude(self, vehicle: Vehicle) -> None:
@@ -735,6 +739,16 @@ class MavlinkAdapter:
             value = 0.0 if self.agent_of(vehicle) is None else 1.0
         self._as(vehicle).param_value_send(
             name.encode(), value, mav.MAV_PARAM_TYPE_REAL32, len(PARAMETERS), index
+        )
+
+    def _handle_file_transfer_protocol(self, vehicle: Vehicle, msg: Any) -> None:
+        """No files: every MAVLink FTP request gets a NAK at once, so a GCS that tries FTP
+        first (MAVProxy's parameter download) falls back without waiting for a timeout."""
+        seq, session, opcode = struct.unpack_from("<HBB", bytes(msg.payload))
+        header = struct.pack("<HBBBBBBI", (seq + 1) & 0xFFFF, session, FTP_NAK, 1, opcode, 0, 0, 0)
+        payload = (header + bytes([FTP_ERR_FILE_NOT_FOUND])).ljust(251, b"\0")
+        self._as(vehicle).file_transfer_protocol_send(
+            0, msg.get_srcSystem(), msg.get_srcComponent(), list(payload)
         )
 
     def _handle_mission_request_list(self, vehicle: Vehicle, msg: Any) -> None:

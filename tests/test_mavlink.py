@@ -8,6 +8,7 @@ import io
 import json
 import math
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -163,6 +164,13 @@ def test_answers_the_qgroundcontrol_connect_sequence(router_endpoint, hosted):
         assert params["AP_ENGAGED"] == 1.0
         gcs.mav.mission_request_list_send(1, 1)
         assert receive(gcs, "MISSION_COUNT").count == 0
+        # MAVLink FTP (MAVProxy fetches parameters so first): a NAK at once, no files.
+        open_file_ro = struct.pack("<HBBBBBBI", 7, 0, 4, 0, 0, 0, 0, 0) + b"@PARAM/param.pck"
+        gcs.mav.file_transfer_protocol_send(0, 1, 1, list(open_file_ro.ljust(251, b"\0")))
+        seq, _, opcode, size, req_opcode = struct.unpack_from(
+            "<HBBBB", bytes(receive(gcs, "FILE_TRANSFER_PROTOCOL").payload)
+        )
+        assert (seq, opcode, size, req_opcode) == (8, 129, 1, 4)
         ack = command(gcs, mav.MAV_CMD_NAV_TAKEOFF)
         assert ack.result == mav.MAV_RESULT_UNSUPPORTED
         ack = command(gcs, mav.MAV_CMD_SET_MESSAGE_INTERVAL, math.nan, 1e5)  # a NaN message id
