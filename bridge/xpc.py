@@ -293,9 +293,8 @@ class XpcServer:
         return self._query(ac, "get", GetRequest(fields=fields), GetReply).values[0]
 
     def _pause(self, ac: int, paused: bool) -> None:
-        self.paused[ac] = self._query(ac, "pause", PauseRequest(paused=paused), PauseReply).paused[
-            0
-        ]
+        reply = self._query(ac, "pause", PauseRequest(paused=paused), PauseReply)
+        self.paused[ac] = reply.paused[0]
 
     def _put_controls(self, ac: int, values: list[float]) -> None:
         """Hold ``values`` (XPC pitch, roll, yaw, throttle; -998 keeps) on aircraft ``ac``."""
