@@ -276,8 +276,9 @@ def test_monitor_once_json_reports_the_vehicle(router_endpoint, hosted):
             stderr=subprocess.PIPE,
         )
         try:
+            listen = f"udpin:127.0.0.1:{port}"
             monitor = subprocess.run(
-                skybridge("monitor", "--connect", f"udpin:127.0.0.1:{port}", "--once", "--json"),
+                skybridge("monitor", "--connect", listen, "--once", "--json", "--timeout", "30"),
                 capture_output=True,
                 text=True,
                 timeout=60,
