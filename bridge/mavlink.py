@@ -26,18 +26,18 @@ rates with ``MAV_CMD_SET_MESSAGE_INTERVAL`` or ``REQUEST_DATA_STREAM``.
 QGroundControl's connect sequence is answered without timeouts: ``AUTOPILOT_VERSION``, the
 parameter protocol over :data:`PARAMETERS`, the mission protocol (``MISSION_COUNT`` 0), a NAK
 to every MAVLink FTP request (there are no files) and ``COMMAND_ACK UNSUPPORTED`` for what the
-vehicle does not do. ``DO_SET_MODE`` to custom mode
-PAUSED (2) pauses the aircraft on its bridge, to MANUAL or AUTOPILOT releases it. Target commands
-(``DO_CHANGE_ALTITUDE``, ``DO_REPOSITION`` altitude and yaw, ``GUIDED_CHANGE_HEADING`` /
-``_ALTITUDE``, and writes of the ``TGT_*`` parameters) become an ``AgentTarget`` put on the
-target key of the agent flying that aircraft (found from its ``AgentStatus``), acknowledged
-``ACCEPTED``; values outside :class:`Envelope`, or an aircraft no autopilot flies, are
-``DENIED`` with the reason in a ``STATUSTEXT``. The policy flies heading and altitude only,
-so speed commands (``DO_CHANGE_SPEED``, ``GUIDED_CHANGE_SPEED``) are denied too.
+vehicle does not do. ``DO_SET_MODE`` to custom mode PAUSED (2) pauses the aircraft on its
+bridge, to MANUAL or AUTOPILOT releases it. Target commands (``DO_CHANGE_ALTITUDE``,
+``DO_REPOSITION`` altitude and yaw, ``GUIDED_CHANGE_HEADING`` / ``_ALTITUDE``, and writes of
+the ``TGT_*`` parameters) become an ``AgentTarget`` put on the target key of the agent flying
+that aircraft (found from its ``AgentStatus``), acknowledged ``ACCEPTED``; values outside
+:class:`Envelope`, or an aircraft no autopilot flies, are ``DENIED`` with the reason in a
+``STATUSTEXT``. The policy flies heading and altitude only, so speed commands
+(``DO_CHANGE_SPEED``, ``GUIDED_CHANGE_SPEED``) are denied too.
 
 With ``--signing-key FILE`` (32 bytes, or 64 hex digits) every message sent is signed, and
-every received message but a GCS ``HEARTBEAT`` must carry a valid signature: the others are
-rejected and counted (:attr:`MavlinkAdapter.rejected_signatures`).
+every received message but a GCS ``HEARTBEAT`` or ``RADIO_STATUS`` must carry a valid
+signature: the others are rejected and counted (:attr:`MavlinkAdapter.rejected_signatures`).
 """
 
 from __future__ import annotations
