@@ -96,7 +96,10 @@ def receive(gcs, kind: str, timeout: float = 5.0, **fields):
 
 
 def rates(gcs, seconds: float) -> dict[str, float]:
-    """Messages per second of each type from system 1, from the receive times."""
+    """Messages per second of each type from system 1, from the receive times of those sent
+    from now on (what is already queued would arrive in a burst)."""
+    while gcs.recv_match(blocking=False) is not None:
+        pass
     times: dict[str, list[float]] = defaultdict(list)
     end = time.monotonic() + seconds
     while time.monotonic() < end:
