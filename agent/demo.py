@@ -44,13 +44,13 @@ class Waypoint:
     target: AgentTarget
 
 
-# From the seed task's random start (+-300 ft, +-45 deg around 164 deg / 6000 ft): a turn, a
-# climb, then back to the start's target. The shipped policy learned the seed task's offsets,
-# so each change stays within them (see docs/agent.md, "Known limits").
+# From the seed task's random start (+-300 ft, +-45 deg around 164 deg / 6000 ft): a 90 deg
+# turn, a 300 ft climb, then back to the start's target. The policy's governor releases each
+# change at 3 deg/s, 300 ft/min up and 500 ft/min down (docs/agent.md).
 MISSION = (
-    Waypoint(40.0, AgentTarget(heading_deg=200.0)),
-    Waypoint(90.0, AgentTarget(altitude_ft=6250.0)),
-    Waypoint(140.0, AgentTarget(heading_deg=164.0, altitude_ft=6000.0)),
+    Waypoint(30.0, AgentTarget(heading_deg=254.0)),
+    Waypoint(80.0, AgentTarget(altitude_ft=6300.0)),
+    Waypoint(160.0, AgentTarget(heading_deg=164.0, altitude_ft=6000.0)),
 )
 
 
@@ -64,7 +64,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--policy", type=Path, default=SHIPPED_POLICY, help="policy file")
     parser.add_argument("--seed", type=int, default=0, help="seed of the flight (default 0)")
     parser.add_argument(
-        "--duration", type=float, default=180.0, metavar="S", help="simulated seconds (180)"
+        "--duration", type=float, default=240.0, metavar="S", help="simulated seconds (240)"
     )
     parser.add_argument(
         "--episodes",

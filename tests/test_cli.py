@@ -28,14 +28,14 @@ def test_help_lists_the_commands():
 def test_demo_flies_the_mission_through_the_bus_records_and_plots(tmp_path):
     router = free_endpoint()
     result = run(
-        "demo", "--duration", "150", "--episodes", "0", "--out", str(tmp_path), "--json",
+        "demo", "--duration", "200", "--episodes", "0", "--out", str(tmp_path), "--json",
         "--router", router,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout)
     assert summary["route"] == f"through the bus (embedded router {router})"
     assert summary["outcome"] == "time_limit"
-    assert summary["duration_s"] == pytest.approx(150.0)
+    assert summary["duration_s"] == pytest.approx(200.0)
     plot = Path(summary["plot"])
     assert plot == tmp_path / "flight.png"
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -48,8 +48,8 @@ def test_demo_flies_the_mission_through_the_bus_records_and_plots(tmp_path):
         ]
     changes = [event["detail"] for event in events if event["kind"] == "target_change"]
     assert changes == [
-        "heading_deg=200 altitude_ft=6000",
-        "heading_deg=200 altitude_ft=6250",
+        "heading_deg=254 altitude_ft=6000",
+        "heading_deg=254 altitude_ft=6300",
         "heading_deg=164 altitude_ft=6000",
     ]
 

@@ -85,12 +85,15 @@ def flying(router_endpoint, hosted, signing_key=None, adapter=True):
         yield gcs, vehicle, autopilot, port
 
 
-def receive(gcs, kind: str, timeout: float = 5.0, **fields):
-    """The next message of type ``kind`` whose attributes equal ``fields``."""
+def receive(gcs, kind: str, timeout: float = 5.0, system: int | None = None, **fields):
+    """The next message of type ``kind`` (from ``system``, if given) whose attributes equal
+    ``fields``."""
     deadline = time.monotonic() + timeout
     while (left := deadline - time.monotonic()) > 0:
         msg = gcs.recv_match(type=kind, blocking=True, timeout=left)
-        if msg is not None and all(getattr(msg, k) == v for k, v in fields.items()):
+        if msg is None or (system is not None and msg.get_srcSystem() != system):
+            continue
+        if all(getattr(msg, k) == v for k, v in fields.items()):
             return msg
     raise AssertionError(f"no {kind} {fields} within {timeout} s")
 
@@ -126,8 +129,13 @@ def test_streams_arrive_at_their_rates_and_follow_rate_requests(router_endpoint,
         for msg_id, interval in STREAMS.items():
             name = mav.mavlink_map[msg_id].msgname
             assert measured[name] == pytest.approx(1.0 / interval, rel=0.2), name
-        position = receive(gcs, "GLOBAL_POSITION_INT")
-        assert position.alt / 1000 / FT == pytest.approx(6000.0, abs=100.0)
+        probe = RemoteEnv("c172", "mav", connect=[router_endpoint])
+        try:  # the vehicle shows where the bridge says the aircraft is (it moves < 30 ft/s)
+            position = receive(gcs, "GLOBAL_POSITION_INT", system=1)
+            altitude = probe.telemetry(["altitude_ft"])["altitude_ft"]
+        finally:
+            probe.close()
+        assert position.alt / 1000 / FT == pytest.approx(altitude, abs=30.0)
         assert position.lat / 1e7 == pytest.approx(47.45, abs=0.1)
         # A GCS asks for other rates: ATTITUDE at 8 Hz (SET_MESSAGE_INTERVAL), VFR_HUD at 2 Hz
         # (REQUEST_DATA_STREAM EXTRA2) and no GPS_RAW_INT.
@@ -220,26 +228,26 @@ def test_answers_the_qgroundcontrol_connect_sequence(router_endpoint, hosted):
 
 def test_do_change_altitude_is_acknowledged_and_flown(router_endpoint, hosted):
     """The shipped policy flies the aircraft in real time (speed 1); DO_CHANGE_ALTITUDE
-    commands 150 ft lower (the policy descends well; it does not climb, see docs/agent.md)."""
+    commands 150 ft higher, which its governor releases at 300 ft/min."""
     with flying(router_endpoint, hosted) as (gcs, _, _, _):
         receive(gcs, "HEARTBEAT", custom_mode=MODE_AUTOPILOT)
-        ack = command(gcs, mav.MAV_CMD_DO_CHANGE_ALTITUDE, 5850 * FT, mav.MAV_FRAME_GLOBAL)
+        ack = command(gcs, mav.MAV_CMD_DO_CHANGE_ALTITUDE, 6150 * FT, mav.MAV_FRAME_GLOBAL)
         assert ack.result == mav.MAV_RESULT_ACCEPTED
         started = time.monotonic()
         altitude = math.nan
-        while time.monotonic() - started < 40.0:
-            altitude = receive(gcs, "GLOBAL_POSITION_INT").alt / 1000 / FT
-            if abs(altitude - 5850.0) < 10.0:
+        while time.monotonic() - started < 60.0:
+            altitude = receive(gcs, "GLOBAL_POSITION_INT", system=1).alt / 1000 / FT
+            if abs(altitude - 6150.0) < 10.0:
                 break
         print(f"reached {altitude:.0f} ft after {time.monotonic() - started:.1f} s")
-        assert abs(altitude - 5850.0) < 10.0  # in the altitude band
+        assert abs(altitude - 6150.0) < 10.0  # in the altitude band
         probe = RemoteEnv("c172", "mav", connect=[router_endpoint])
         try:  # the bridge reports what MAVLink showed
             record = probe.telemetry(["altitude_ft", "target_altitude_ft"])
         finally:
             probe.close()
-        assert record["target_altitude_ft"] == pytest.approx(5850.0, abs=0.01)
-        assert abs(record["altitude_ft"] - 5850.0) < 20.0
+        assert record["target_altitude_ft"] == pytest.approx(6150.0, abs=0.01)
+        assert abs(record["altitude_ft"] - 6150.0) < 20.0
 
 
 def test_signing_rejects_unsigned_and_wrongly_signed_commands(router_endpoint, hosted):
