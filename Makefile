@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint format bench policy clean
+.PHONY: demo test lint format bench policy swarm-policies clean
 
 demo: $(STAMP)
 	$(BIN)/skybridge demo
@@ -35,6 +35,19 @@ POLICY_STEPS ?= 400000
 policy: $(STAMP)
 	$(BIN)/skybridge agent train --sim c172:hold-short --algo ppo --seed 0 --quiet \
 		--steps $(POLICY_STEPS) --run-dir $(POLICY_RUN) --export $(POLICY_OUT)
+
+# The shipped swarm policies: MADDPG, seed 0, 1 M env steps of seed 001's exp9 and exp10 each
+# (deterministic: the same command writes the same files).
+SWARM_RUN ?= runs/policy-swarm
+SWARM_OUT ?= agent/policies
+SWARM_STEPS ?= 1000000
+SWARM_EXPERIMENTS ?= exp9 exp10
+swarm-policies: $(STAMP)
+	for exp in $(SWARM_EXPERIMENTS); do \
+		$(BIN)/skybridge agent train --sim swarm:$$exp --algo maddpg --seed 0 --quiet \
+			--steps $(SWARM_STEPS) --run-dir $(SWARM_RUN)-$$exp \
+			--export $(SWARM_OUT)/swarm-$$exp.pt || exit 1; \
+	done
 
 # The CPU build of PyTorch goes in first, pinned: an unpinned torch would pull a CUDA build.
 $(STAMP): pyproject.toml

@@ -56,7 +56,7 @@ TRAIN_SEED_BASE = 1_000_000
 class MADDPGConfig:
     """MADDPG's settings (``--set KEY=VALUE`` on ``skybridge agent train``)."""
 
-    num_worlds: int = 50
+    num_envs: int = 50  # worlds stepped together
     learning_rate: float = 1e-2
     gamma: float = 0.95
     batch_size: int = 1024
@@ -70,7 +70,7 @@ class MADDPGConfig:
     straight_through: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("num_worlds", "batch_size", "hidden", "buffer_size", "update_every"):
+        for name in ("num_envs", "batch_size", "hidden", "buffer_size", "update_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0 < self.tau <= 1 or not 0 <= self.gamma < 1 or not self.learning_rate > 0:
@@ -187,11 +187,15 @@ def clip_per_agent(parameters: Sequence[nn.Parameter], max_norm: float) -> torch
 
 
 class MADDPG:
-    """MADDPG on ``config.num_worlds`` batched worlds of one swarm experiment."""
+    """MADDPG on ``config.num_envs`` batched worlds of one swarm experiment, with the
+    training interface of :class:`agent.trainer.Trainer` (``train``, ``save_checkpoint``,
+    ``save_policy``, ``from_state``, ``history``)."""
+
+    algo = "maddpg"
 
     def __init__(self, experiment: SwarmConfig, config: MADDPGConfig, seed: int = 0) -> None:
         self.experiment, self.config, self.seed = experiment, config, seed
-        self.worlds = SwarmWorlds(experiment, config.num_worlds)
+        self.worlds = SwarmWorlds(experiment, config.num_envs)
         self.agents = agent_names(experiment)
         self.obs_dims = self.worlds.observation_dims
         n, width = len(self.agents), max(self.obs_dims)
@@ -275,7 +279,7 @@ class MADDPG:
 
     def _seeds(self) -> list[int]:
         first = TRAIN_SEED_BASE + self.seed * 100_000_000 + self.episodes
-        return list(range(first, first + self.config.num_worlds))
+        return list(range(first, first + self.config.num_envs))
 
     def train(
         self,
@@ -288,7 +292,7 @@ class MADDPG:
         (every world finishes its episode at the same step)."""
         config, width = self.config, self.buffer.obs.shape[-1]
         observations = self.worlds.reset(self._seeds())
-        returns = np.zeros(config.num_worlds)
+        returns = np.zeros(config.num_envs)
         due, losses, started = 0, {}, time.perf_counter()
         round_start = self.global_step
         while self.global_step < total_steps and not should_stop():
@@ -302,21 +306,27 @@ class MADDPG:
                 pad_observations(next_observations, width).transpose(1, 0, 2),
             )
             returns += rewards.sum(1)
-            self.global_step += config.num_worlds
+            self.global_step += config.num_envs
             observations = next_observations
             if self.buffer.size >= config.learning_starts:
-                due += config.num_worlds
+                due += config.num_envs
                 while due >= config.update_every:
                     due -= config.update_every
                     losses = self.update()
             if done:
-                self.episodes += config.num_worlds
+                self.episodes += config.num_envs
                 elapsed = time.perf_counter() - started
+                # The keys of agent.trainer's records, so that the train command's bar,
+                # metrics and curves serve both; "update" counts rounds of episodes.
                 record = {
+                    "update": len(self.history) + 1,
                     "global_step": self.global_step,
-                    "episodes": self.episodes,
-                    "updates": self.updates,
+                    "episodes": config.num_envs,
+                    "gradient_steps": self.updates,
                     "mean_return": float(returns.mean()),
+                    "mean_length": float(self.experiment.episode_steps),
+                    "in_band_pct": None,
+                    "failures": 0,
                     "steps_per_s": (self.global_step - round_start) / max(elapsed, 1e-9),
                     "losses": dict(losses),
                 }
@@ -338,7 +348,7 @@ class MADDPG:
             "seed": self.seed,
         }
 
-    def save_policy(self, path: str | Path, name: str) -> Path:
+    def save_policy(self, path: str | Path, name: str = "maddpg") -> Path:
         state = {
             "format": POLICY_FORMAT,
             "experiment": dataclasses.asdict(self.experiment),

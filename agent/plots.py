@@ -13,7 +13,8 @@ import matplotlib.pyplot as plt
 
 
 def plot_training(history: Sequence[dict[str, Any]], path: str | Path, title: str) -> Path:
-    """Return, time in band and the losses against environment steps."""
+    """Return, time in band (where the records have it) and the losses against environment
+    steps."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     steps = [record["global_step"] for record in history]
@@ -22,18 +23,23 @@ def plot_training(history: Sequence[dict[str, Any]], path: str | Path, title: st
         pairs = [(s, r[key]) for s, r in zip(steps, history, strict=True) if r[key] is not None]
         return [s for s, _ in pairs], [v for _, v in pairs]
 
-    figure, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    # Time in band is the C172's figure; other sims' records carry None.
+    in_band = any(record["in_band_pct"] is not None for record in history)
+    figure, axes = plt.subplots(2 + in_band, 1, figsize=(9, 5.5 + 2.5 * in_band), sharex=True)
     axes[0].plot(*series("mean_return"), ".", markersize=3)
     axes[0].set_ylabel("episode return")
-    axes[1].plot(*series("in_band_pct"), ".", markersize=3, color="tab:green")
-    axes[1].set_ylabel("time in band %")
-    axes[1].set_ylim(-2, 102)
-    for name in sorted(history[0]["losses"]) if history else ():
-        axes[2].plot(steps, [r["losses"][name] for r in history], label=name, linewidth=0.8)
-    axes[2].set_yscale("symlog", linthresh=1e-3)
-    axes[2].set_ylabel("losses")
-    axes[2].legend(fontsize=7, ncol=3)
-    axes[2].set_xlabel("environment steps")
+    if in_band:
+        axes[1].plot(*series("in_band_pct"), ".", markersize=3, color="tab:green")
+        axes[1].set_ylabel("time in band %")
+        axes[1].set_ylim(-2, 102)
+    # The last record names every loss (MADDPG's first records, before it learns, have none).
+    for name in sorted(history[-1]["losses"]) if history else ():
+        losses = [r["losses"].get(name, float("nan")) for r in history]
+        axes[-1].plot(steps, losses, label=name, linewidth=0.8)
+    axes[-1].set_yscale("symlog", linthresh=1e-3)
+    axes[-1].set_ylabel("losses")
+    axes[-1].legend(fontsize=7, ncol=3)
+    axes[-1].set_xlabel("environment steps")
     figure.suptitle(title)
     figure.tight_layout()
     figure.savefig(path, dpi=110)

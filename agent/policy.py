@@ -138,10 +138,17 @@ def _load_gaussian(state: dict[str, Any]) -> GaussianPolicy:
     )
 
 
+def _load_maddpg(state: dict[str, Any]) -> Any:
+    from agent.maddpg import load_maddpg  # agent.maddpg imports this module
+
+    return load_maddpg(state)
+
+
 # Each kind of policy file, by its format string: how to build the object that acts from the
 # loaded state. A new kind of policy adds its format here.
 POLICY_LOADERS: dict[str, Callable[[dict[str, Any]], Any]] = {
     POLICY_FORMAT: _load_gaussian,
+    "skybridge-maddpg-policy/1": _load_maddpg,  # agent.maddpg.POLICY_FORMAT
 }
 
 

@@ -1,4 +1,5 @@
-"""``skybridge agent train``: train A2C or PPO, in-process or over the bus.
+"""``skybridge agent train``: train A2C or PPO, in-process or over the bus, or MADDPG on the
+swarm sim's batched worlds (``--sim swarm:exp9 --algo maddpg``).
 
 Writes into the run folder (default ``runs/train-<algo>-<time>``):
 
@@ -27,6 +28,7 @@ import torch
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from agent import maddpg
 from agent.plots import plot_training
 from agent.sims import parse_agent_sim
 from agent.trainer import Trainer, load_checkpoint, make_config
@@ -34,6 +36,7 @@ from bridge.cli import add_bus_arguments, open_bus_session, stop_on_signals
 from bridge.client import RemoteVectorEnv
 from bridge.protocol import AgentKeys, TrainingMetrics, encode
 from recordings.recorder import add_record_argument, recording
+from sim import swarm
 
 CHECKPOINT_NAME = "checkpoint.pt"
 POLICY_NAME = "policy.pt"
@@ -42,7 +45,8 @@ POLICY_NAME = "policy.pt"
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "train",
-        help="train A2C or PPO on a sim, in-process or over the bus (--remote)",
+        help="train A2C or PPO on a sim, in-process or over the bus (--remote), or MADDPG on "
+        "the swarm",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -50,9 +54,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--sim",
         default="c172",
         metavar="NAME[:VARIANT]",
-        help="sim and task variant to train on (default c172, on its 'hold-short' task)",
+        help="sim and task variant to train on (default c172, on its 'hold-short' task; "
+        "swarm:exp1 ... swarm:exp10 with --algo maddpg)",
     )
-    parser.add_argument("--algo", choices=("a2c", "ppo"), default="ppo", help="default ppo")
+    parser.add_argument(
+        "--algo", choices=("a2c", "ppo", "maddpg"), default="ppo", help="default ppo"
+    )
     parser.add_argument(
         "--remote",
         action="store_true",
@@ -61,7 +68,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--steps", type=int, default=1_000_000, help="total environment steps (default 1e6)"
     )
-    parser.add_argument("--num-envs", type=int, default=None, help="parallel envs (default 16)")
+    parser.add_argument(
+        "--num-envs",
+        type=int,
+        default=None,
+        help="parallel envs (default 16; maddpg: batched worlds, default 50)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of networks and envs")
     parser.add_argument(
         "--set",
@@ -81,7 +93,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=int,
         default=50,
         metavar="UPDATES",
-        help="write a checkpoint every this many updates (default 50)",
+        help="write a checkpoint every this many updates (maddpg: rounds of episodes; default 50)",
     )
     parser.add_argument(
         "--export",
@@ -112,8 +124,34 @@ def parse_overrides(pairs: list[str]) -> dict[str, Any]:
     return overrides
 
 
-def build(args: argparse.Namespace, stack: contextlib.ExitStack) -> tuple[Trainer, Any]:
+def build_maddpg(args: argparse.Namespace) -> maddpg.MADDPG:
+    """MADDPG on ``--sim swarm:expK``, new or resumed."""
+    if args.remote:
+        raise ValueError("maddpg trains on in-process batched worlds; --remote is for a2c / ppo")
+    name, _, variant = args.sim.partition(":")
+    if name != "swarm":
+        raise ValueError(f"maddpg learns the swarm sim (--sim swarm:exp1 ... exp10), not {name!r}")
+    checkpoint = args.run_dir / CHECKPOINT_NAME
+    if args.resume:
+        if not checkpoint.is_file():
+            raise ValueError(f"--resume: no checkpoint at {checkpoint}")
+        return maddpg.MADDPG.from_state(maddpg.load_checkpoint(checkpoint))
+    overrides = parse_overrides(args.set)
+    if args.num_envs is not None:
+        overrides["num_envs"] = args.num_envs
+    config = maddpg.make_config(**overrides)
+    return maddpg.MADDPG(swarm.make_config(variant or "exp9"), config, args.seed)
+
+
+def build(
+    args: argparse.Namespace, stack: contextlib.ExitStack
+) -> tuple[Trainer | maddpg.MADDPG, Any]:
     """The trainer (new or resumed) and the open bus session."""
+    if args.algo == "maddpg":
+        trainer = build_maddpg(args)
+        session = open_bus_session(args)
+        stack.callback(session.close)
+        return trainer, session
     agent_sim, variant = parse_agent_sim(args.sim)
     session = open_bus_session(args)
     stack.callback(session.close)
@@ -221,6 +259,8 @@ def run(args: argparse.Namespace) -> int:
 def describe(record: dict[str, Any]) -> str:
     if record["mean_return"] is None:
         return f"{record['steps_per_s']:,.0f} steps/s"
+    if record["in_band_pct"] is None:
+        return f"return {record['mean_return']:.1f}  {record['steps_per_s']:,.0f} steps/s"
     return (
         f"return {record['mean_return']:.1f}  in band {record['in_band_pct']:.0f}%  "
         f"failures {record['failures']}  {record['steps_per_s']:,.0f} steps/s"
