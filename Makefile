@@ -26,6 +26,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/bridge_throughput.py
 	$(BIN)/python bench/recorder.py
 	$(BIN)/python bench/train_c172.py
+	$(BIN)/python bench/swarm.py
 
 # The shipped policy: PPO, seed 0, on the seed task in one-minute episodes (deterministic:
 # the same command writes the same file).

@@ -47,3 +47,11 @@ def test_bridge_throughput_bench_runs_local_and_bridged():
     )
     assert "one bridge process" in out
     assert "two bridge processes" in out
+
+
+def test_swarm_bench_trains_evaluates_and_measures_throughput(tmp_path):
+    out = bench("swarm.py", "--experiments", "exp1", "--steps", "5000", "--runs",
+                str(tmp_path / "run"), "--throughput-steps", "1000", "--batches", "4")  # fmt: skip
+    assert "exp1" in out
+    assert "SwarmWorlds (numpy batch)" in out
+    assert (tmp_path / "run-exp1" / "policy.pt").is_file()
