@@ -1,4 +1,5 @@
-"""The bus turned back into Gymnasium: :class:`RemoteEnv` and :class:`RemoteVectorEnv`.
+"""The bus turned back into Gymnasium: :class:`RemoteEnv` and :class:`RemoteVectorEnv`, and
+into PettingZoo for a multi-agent sim: :class:`RemoteParallelEnv`.
 
 ``RemoteVectorEnv(sim="c172", num_envs=16)`` finds bridges through their liveliness tokens,
 spreads its instances evenly over them (rows in bridge-name order; it may span several bridges,
@@ -24,11 +25,15 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import zenoh
+from pettingzoo import ParallelEnv
 
 from bridge.protocol import (
     DEFAULT_PREFIX,
     DEFAULT_ROUTER_ENDPOINT,
     PROTOCOL_VERSION,
+    AgentsInfo,
+    AgentsStepReply,
+    AgentsStepRequest,
     BridgeInfo,
     ErrorReply,
     GetReply,
@@ -320,6 +325,90 @@ class RemoteEnv(gym.Env):
 
     def pause(self, paused: bool = True) -> bool:
         return self._call("pause", PauseRequest(paused=paused), PauseReply).paused[0]
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+class RemoteParallelEnv(ParallelEnv):
+    """One bridged instance of a multi-agent sim (``swarm``) as a PettingZoo ``ParallelEnv``:
+    one ``step_agents`` round trip per step, every agent's action in, every agent's figures
+    out. Arguments as :class:`RemoteEnv`'s."""
+
+    metadata = {"name": "skybridge_remote_parallel_v0", "render_modes": []}  # noqa: RUF012
+
+    def __init__(
+        self,
+        sim: str = "swarm",
+        bridge: str | None = None,
+        instance: int = 0,
+        connect: Sequence[str] = (DEFAULT_ROUTER_ENDPOINT,),
+        prefix: str = DEFAULT_PREFIX,
+        timeout: float = 10.0,
+        discover_timeout: float = 5.0,
+        session: zenoh.Session | None = None,
+    ) -> None:
+        self.bus = Bus(sim, connect, prefix, timeout, session)
+        try:
+            info = self.bus.discover([bridge] if bridge else None, discover_timeout)[0]
+            if not 0 <= instance < info.count:
+                raise ValueError(
+                    f"bridge {info.bridge} has instances 0..{info.count - 1}, not {instance}"
+                )
+            key = self.bus.keys(info.bridge).verb("agents")
+            agents = self.bus.query_all([(info.bridge, key, None)], AgentsInfo)[0]
+        except BaseException:
+            self.bus.close()
+            raise
+        self.bridge_info, self.instance = info, instance
+        self._keys = self.bus.keys(info.bridge)
+        self.possible_agents = list(agents.agents)
+        self.agents: list[str] = []
+        self._observation_spaces = dict(
+            zip(self.possible_agents, map(box, agents.observation_spaces), strict=True)
+        )
+        self._action_spaces = dict(
+            zip(self.possible_agents, map(box, agents.action_spaces), strict=True)
+        )
+
+    def observation_space(self, agent: str) -> gym.spaces.Box:
+        return self._observation_spaces[agent]
+
+    def action_space(self, agent: str) -> gym.spaces.Box:
+        return self._action_spaces[agent]
+
+    def _call(self, verb: str, request: Message, reply_type: type[Message]) -> Any:
+        key = self._keys.instance_verb(self.instance, verb)
+        return self.bus.query_all([(self.bridge_info.bridge, key, request)], reply_type)[0]
+
+    def _observations(self, values: dict[str, list[float]]) -> dict[str, np.ndarray]:
+        return {
+            agent: np.asarray(obs, dtype=self._observation_spaces[agent].dtype)
+            for agent, obs in values.items()
+        }
+
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
+        reply = self._call("reset", ResetRequest(seeds=[seed], options=options), ResetReply)
+        self.agents = list(self.possible_agents)
+        return self._observations(reply.observations[0]), reply.infos[0]
+
+    def step(self, actions: dict[str, Any]):
+        rows = {}
+        for agent, action in actions.items():
+            values = np.asarray(action, dtype=np.float64)
+            if not np.isfinite(values).all():
+                raise ValueError(f"{agent}: action must be finite, got {values.tolist()}")
+            rows[agent] = values.ravel().tolist()
+        try:
+            reply = self._call("step_agents", AgentsStepRequest(actions=[rows]), AgentsStepReply)
+        except BridgeError as exc:
+            if exc.code == "not_reset":
+                raise RuntimeError("call reset() before step(), and after an episode ends") from exc
+            raise
+        terminated, truncated = reply.terminated[0], reply.truncated[0]
+        self.agents = [a for a in self.agents if not (terminated.get(a) or truncated.get(a))]
+        observations = self._observations(reply.observations[0])
+        return observations, reply.rewards[0], terminated, truncated, reply.infos[0]
 
     def close(self) -> None:
         self.bus.close()

@@ -10,11 +10,13 @@ Key layout under a prefix (default ``skybridge``), for a bridge named ``B`` host
 
     <prefix>/S/B                  liveliness token of the bridge
     <prefix>/S/B/<verb>           batch queries for the bridge's instances:
-                                  step, reset, pause, get, set, info
+                                  step, reset, pause, get, set, info; a multi-agent sim
+                                  (the swarm) steps with step_agents and names its agents'
+                                  spaces on agents
     <prefix>/S/B/diagnostics      publication: counters (dropped ctrl puts, rejected queries)
     <prefix>/S/B/<i>              liveliness token of instance i (0-based)
     <prefix>/S/B/<i>/<verb>       queries for instance i alone: step, reset, pause, get, set,
-                                  target
+                                  target, step_agents
     <prefix>/S/B/<i>/state        publication: instance i's telemetry after every step
     <prefix>/S/B/<i>/event        publication: episode start / end, target change, pause, pose
     <prefix>/S/B/<i>/ctrl         subscription: real-time controls for instance i (latest wins)
@@ -50,8 +52,8 @@ Index = Annotated[int, Meta(ge=0, lt=1 << 16)]
 Seed = Annotated[int, Meta(ge=0, le=(1 << 63) - 1)]
 Name = Annotated[str, Meta(pattern=r"^[A-Za-z0-9_.-]{1,64}$")]
 
-QUERY_VERBS = ("step", "reset", "pause", "get", "set", "target")
-BRIDGE_VERBS = (*QUERY_VERBS, "info")
+QUERY_VERBS = ("step", "reset", "pause", "get", "set", "target", "step_agents")
+BRIDGE_VERBS = (*QUERY_VERBS, "info", "agents")
 _CHUNK = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 
@@ -80,6 +82,30 @@ class StepReply(Message):
     terminated: list[bool]
     truncated: list[bool]
     infos: list[dict[str, Any]]
+
+
+class AgentsStepRequest(Message):
+    """Advance each addressed instance of a multi-agent sim one step: all its agents at once.
+
+    ``actions`` holds one object per addressed instance (as :class:`StepRequest`'s rows),
+    mapping every live agent's name to its action. ``autoreset`` as in :class:`StepRequest`:
+    the row of an instance whose episode had ended is its reset observations, rewards 0.
+    A multi-agent sim's ``reset`` replies with one such object of observations per instance.
+    """
+
+    actions: list[dict[Name, list[Finite]]]
+    instances: list[Index] | None = None
+    autoreset: bool = False
+
+
+class AgentsStepReply(Message):
+    """One object per addressed instance, keyed by agent name (PettingZoo's parallel step)."""
+
+    observations: list[dict[str, list[float]]]
+    rewards: list[dict[str, float]]
+    terminated: list[dict[str, bool]]
+    truncated: list[dict[str, bool]]
+    infos: list[dict[str, dict[str, Any]]]
 
 
 class ResetRequest(Message):
@@ -175,6 +201,15 @@ class SpaceSpec(Message):
     low: list[float]
     high: list[float]
     dtype: str
+
+
+class AgentsInfo(Message):
+    """A multi-agent sim's agents and each one's spaces (the bridge's ``agents`` query);
+    :class:`BridgeInfo` carries the first agent's."""
+
+    agents: list[str]
+    observation_spaces: list[SpaceSpec]
+    action_spaces: list[SpaceSpec]
 
 
 class BridgeInfo(Message):
@@ -308,6 +343,9 @@ MESSAGES: tuple[type[Message], ...] = (
     Control,
     ErrorReply,
     BridgeInfo,
+    AgentsStepRequest,
+    AgentsStepReply,
+    AgentsInfo,
     State,
     Event,
     Diagnostics,
@@ -323,6 +361,7 @@ REQUESTS: dict[str, type[Message]] = {
     "get": GetRequest,
     "set": SetPoseRequest,
     "target": SetTargetRequest,
+    "step_agents": AgentsStepRequest,
 }
 
 M = TypeVar("M", bound=Message)

@@ -14,6 +14,10 @@ of a query is on the bus before the next query is served. ``State`` records are 
 instances whose ``state`` key has a subscriber (the publisher's matching status); the puts use
 Zenoh's default batching (``express=True`` costs a send per message, several times more).
 
+A multi-agent sim (a PettingZoo ``ParallelEnv``, :attr:`SimSpec.agents` set) is lockstep only
+and steps with ``step_agents`` (every agent's action in, every agent's observation, reward and
+flags out); its ``reset`` replies carry one observation object per instance, keyed by agent.
+
 All queries are served in arrival order by one thread, so a query sees the instances exactly
 as the previous one left them. A query is validated whole before any instance moves: a bad
 request is answered with an error and changes nothing.
@@ -34,6 +38,9 @@ import zenoh
 from bridge.protocol import (
     PROTOCOL_VERSION,
     REQUESTS,
+    AgentsInfo,
+    AgentsStepReply,
+    AgentsStepRequest,
     BridgeInfo,
     Control,
     Diagnostics,
@@ -76,6 +83,13 @@ def _describe(values: dict[str, float]) -> str:
     return " ".join(f"{name}={value:g}" for name, value in values.items())
 
 
+def _wire(obs: Any) -> Any:
+    """An observation as JSON values: a list, or an object of lists for a multi-agent sim."""
+    if isinstance(obs, dict):
+        return {agent: np.asarray(value).tolist() for agent, value in obs.items()}
+    return obs.tolist()
+
+
 def space_spec(space: gym.Space) -> SpaceSpec:
     if not isinstance(space, gym.spaces.Box):
         raise TypeError(f"only Box spaces travel on the bus, got {space}")
@@ -113,9 +127,12 @@ class Bridge:
         self.session, self.spec, self.variant, self.count = session, spec, variant, count
         self.keys = Keys(spec.name, name, prefix)
         self.speed, self.seed = speed, seed
+        if spec.agents is not None and speed is not None:
+            raise ValueError(f"{spec.name} is a multi-agent sim: lockstep only")
         self.envs = [spec.make(variant) for _ in range(count)]
+        self.agents = spec.agents(self.envs[0]) if spec.agents is not None else None
         self.telemetry_fields = tuple(spec.telemetry(self.envs[0]))
-        self._action_size = int(np.prod(self.envs[0].action_space.shape))
+        self._action_size = int(np.prod(self._spaces(0)[1].shape))
         self._needs_reset = [True] * count
         self._paused = [False] * count
         self._episodes = [0] * count
@@ -226,6 +243,8 @@ class Bridge:
         parts = key[len(self.keys.base) + 1 :].split("/")
         if len(parts) == 1 and parts[0] == "info":
             return self.info()
+        if len(parts) == 1 and parts[0] == "agents" and self.agents is not None:
+            return self.agents_info()
         if len(parts) == 1 and parts[0] in REQUESTS:
             verb, single = parts[0], None
         elif len(parts) == 2 and parts[0].isdigit() and parts[1] in REQUESTS:
@@ -240,8 +259,25 @@ class Bridge:
         targets = self._targets(request.instances, single)
         return getattr(self, f"_{verb}")(request, targets)
 
+    def _spaces(self, index: int) -> tuple[gym.Space, gym.Space]:
+        """Agent ``index``'s observation and action spaces (a single-agent sim's own)."""
+        env = self.envs[0]
+        if self.agents is None:
+            return env.observation_space, env.action_space
+        agent = self.agents[index]
+        return env.observation_space(agent), env.action_space(agent)
+
+    def agents_info(self) -> AgentsInfo:
+        spaces = [self._spaces(i) for i in range(len(self.agents or ()))]
+        return AgentsInfo(
+            agents=list(self.agents or ()),
+            observation_spaces=[space_spec(obs) for obs, _ in spaces],
+            action_spaces=[space_spec(action) for _, action in spaces],
+        )
+
     def info(self) -> BridgeInfo:
         env = self.envs[0]
+        observation_space, action_space = self._spaces(0)
         return BridgeInfo(
             bridge=self.keys.bridge,
             sim=self.spec.name,
@@ -251,8 +287,8 @@ class Bridge:
             mode="lockstep" if self.speed is None else "realtime",
             speed=self.speed or 0.0,
             agent_hz=self.spec.agent_hz(env),
-            observation_space=space_spec(env.observation_space),
-            action_space=space_spec(env.action_space),
+            observation_space=space_spec(observation_space),
+            action_space=space_spec(action_space),
             telemetry_fields=list(self.telemetry_fields),
         )
 
@@ -269,21 +305,31 @@ class Bridge:
             raise ProtocolError("unknown_key", f"instances {instances} on a bridge of {self.count}")
         return instances
 
-    def _step(self, request: StepRequest, targets: list[int]) -> StepReply:
+    def _check_rows(self, request: StepRequest | AgentsStepRequest, targets: list[int]) -> None:
+        """Refuse a step on a real-time bridge, or with a row count not the instances'."""
         if self.speed is not None:
             raise ProtocolError("realtime", "this bridge free-runs; send controls on the ctrl keys")
         if len(request.actions) != len(targets):
             raise ProtocolError(
                 "bad_shape", f"{len(request.actions)} action rows for {len(targets)} instances"
             )
+
+    def _check_ready(self, request: StepRequest | AgentsStepRequest, targets: list[int]) -> None:
+        """Refuse a step of a paused or finished instance (caller holds the lock)."""
+        for i in targets:
+            if self._paused[i]:
+                raise ProtocolError("paused", f"instance {i} is paused")
+            if self._needs_reset[i] and not request.autoreset:
+                raise ProtocolError("not_reset", f"instance {i} needs a reset")
+
+    def _step(self, request: StepRequest, targets: list[int]) -> StepReply:
+        if self.agents is not None:
+            raise ProtocolError("unknown_key", f"{self.spec.name} is multi-agent: use step_agents")
+        self._check_rows(request, targets)
         for row in request.actions:
             self._check_action(row)
         with self._lock:
-            for i in targets:
-                if self._paused[i]:
-                    raise ProtocolError("paused", f"instance {i} is paused")
-                if self._needs_reset[i] and not request.autoreset:
-                    raise ProtocolError("not_reset", f"instance {i} needs a reset")
+            self._check_ready(request, targets)
             reply = StepReply(observations=[], rewards=[], terminated=[], truncated=[], infos=[])
             for i, action in zip(targets, request.actions, strict=True):
                 if self._needs_reset[i]:
@@ -298,6 +344,40 @@ class Bridge:
                 reply.infos.append(info)
         return reply
 
+    def _step_agents(self, request: AgentsStepRequest, targets: list[int]) -> AgentsStepReply:
+        if self.agents is None:
+            raise ProtocolError("unknown_key", f"{self.spec.name} is single-agent: use step")
+        self._check_rows(request, targets)
+        with self._lock:
+            self._check_ready(request, targets)
+            for i, actions in zip(targets, request.actions, strict=True):
+                live = set(self.envs[i].agents) if not self._needs_reset[i] else set(actions)
+                if set(actions) != live:
+                    raise ProtocolError(
+                        "bad_shape",
+                        f"instance {i} takes actions of {sorted(live)}, got {sorted(actions)}",
+                    )
+                for row in actions.values():
+                    self._check_action(row)
+            reply = AgentsStepReply(
+                observations=[], rewards=[], terminated=[], truncated=[], infos=[]
+            )
+            for i, actions in zip(targets, request.actions, strict=True):
+                if self._needs_reset[i]:
+                    obs, info = self._reset_one(i, None, None)
+                    rewards = {agent: 0.0 for agent in obs}
+                    terminated = truncated = {agent: False for agent in obs}
+                else:
+                    arrays = {agent: np.asarray(row) for agent, row in actions.items()}
+                    stepped = self._step_agents_one(i, arrays)
+                    obs, rewards, terminated, truncated, info = stepped
+                reply.observations.append(_wire(obs))
+                reply.rewards.append({agent: float(r) for agent, r in rewards.items()})
+                reply.terminated.append({agent: bool(f) for agent, f in terminated.items()})
+                reply.truncated.append({agent: bool(f) for agent, f in truncated.items()})
+                reply.infos.append(info)
+        return reply
+
     def _reset(self, request: ResetRequest, targets: list[int]) -> ResetReply:
         seeds = request.seeds if request.seeds is not None else [None] * len(targets)
         if len(seeds) != len(targets):
@@ -306,7 +386,7 @@ class Bridge:
         with self._lock:
             for i, seed in zip(targets, seeds, strict=True):
                 obs, info = self._reset_one(i, seed, request.options)
-                reply.observations.append(obs.tolist())
+                reply.observations.append(_wire(obs))
                 reply.infos.append(info)
         return reply
 
@@ -398,6 +478,18 @@ class Bridge:
             reason = info.get("termination_reason") or info.get("truncation_reason") or ""
             self._publish_event(i, "episode_end", reason)
         return obs, reward, terminated, truncated, info
+
+    def _step_agents_one(self, i: int, actions: dict[str, np.ndarray]):
+        """Step a multi-agent instance; its episode ends when no agent is left."""
+        env = self.envs[i]
+        obs, rewards, terminated, truncated, infos = env.step(actions)
+        self._needs_reset[i] = not env.agents
+        self._steps[i] += 1
+        self._publish_state(i)
+        if not env.agents:
+            reason = "terminated" if any(terminated.values()) else "time_limit"
+            self._publish_event(i, "episode_end", reason)
+        return obs, rewards, terminated, truncated, infos
 
     def _publish_state(self, i: int) -> None:
         """Queue instance ``i``'s ``State`` as it is now (caller holds the lock)."""

@@ -13,6 +13,7 @@ from typing import Any
 
 import gymnasium as gym
 
+from sim import swarm
 from sim.c172 import POSE_FIELDS, C172Env, action_to_controls
 from sim.tasks import TASKS
 
@@ -24,7 +25,8 @@ class SimSpec:
     name: str
     variants: tuple[str, ...]
     default_variant: str
-    make: Callable[[str], gym.Env]
+    # A gymnasium.Env, or a PettingZoo ParallelEnv for a multi-agent sim (see ``agents``).
+    make: Callable[[str], Any]
     agent_hz: Callable[[gym.Env], float]
     telemetry: Callable[[gym.Env], dict[str, Any]]
     # Raises ValueError for an action the sim would refuse, before anything moves.
@@ -33,6 +35,8 @@ class SimSpec:
     neutral_action: tuple[float, ...]
     pose_fields: tuple[str, ...] = ()
     target_fields: tuple[str, ...] = ()
+    # A multi-agent sim names its agents; its instances step with ``step_agents``.
+    agents: Callable[[Any], list[str]] | None = None
 
     def set_pose(self, env: gym.Env, pose: dict[str, float]) -> None:
         if not self.pose_fields:
@@ -58,6 +62,18 @@ def _validate_c172_action(env: gym.Env, action: list[float]) -> None:
     action_to_controls(action)
 
 
+def _swarm_telemetry(env: swarm.SwarmParallelEnv) -> dict[str, Any]:
+    """The whole world: the leader (row 0) and the followers, the landmarks."""
+    world = env.world
+    return {
+        "step": world.t,
+        "positions": world.positions[0].tolist(),
+        "velocities": world.velocities[0].tolist(),
+        "landmarks": world.landmarks[0].tolist(),
+        "landmarks_active": world.active()[0].tolist(),
+    }
+
+
 SIMS: dict[str, SimSpec] = {
     "c172": SimSpec(
         name="c172",
@@ -70,6 +86,17 @@ SIMS: dict[str, SimSpec] = {
         neutral_action=(0.0, 0.0, 0.0, 0.0),
         pose_fields=POSE_FIELDS,
         target_fields=("heading_deg", "altitude_ft"),
+    ),
+    "swarm": SimSpec(
+        name="swarm",
+        variants=tuple(swarm.EXPERIMENTS),
+        default_variant="exp9",
+        make=swarm.parallel_env,
+        agent_hz=lambda env: 1.0 / swarm.DT,
+        telemetry=_swarm_telemetry,
+        validate_action=lambda env, action: None,  # any finite soft action: the env clips
+        neutral_action=(1.0, 0.0, 0.0, 0.0, 0.0),  # no-op
+        agents=lambda env: list(env.possible_agents),
     ),
 }
 

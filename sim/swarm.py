@@ -115,6 +115,10 @@ LOG_DISTANCE_FLOOR = 1e-3
 SIGMA = 1.0  # exp9/10's exponential decay scale
 DISTANCE_WEIGHT, ALIGNMENT_WEIGHT = 0.7, 0.3
 
+# No observation can reach it (speeds <= 1 /s for 10 s from within [-1, 1]^2 give offsets under
+# 25); finite, so that the spaces travel on the bus as JSON.
+OBSERVATION_BOUND = 100.0
+
 ActionKind = Literal["soft", "discrete", "continuous"]
 ACTION_KINDS: tuple[str, ...] = ("soft", "discrete", "continuous")
 SOFT_ACTION_DIM = 5
@@ -477,7 +481,7 @@ class SwarmParallelEnv(ParallelEnv):
         self.possible_agents = agent_names(config)
         self.agents: list[str] = []
         self._observation_spaces = {
-            agent: gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
+            agent: gym.spaces.Box(-OBSERVATION_BOUND, OBSERVATION_BOUND, (dim,), np.float32)
             for agent, dim in zip(self.possible_agents, self.world.observation_dims, strict=True)
         }
         self._action_space = {
