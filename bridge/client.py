@@ -247,23 +247,13 @@ def _error_of(payload: bytes) -> ErrorReply:
         return ErrorReply(code="internal", message=payload[:200].decode(errors="replace"))
 
 
-class RemoteEnv(gym.Env):
-    """One bridged instance as a ``gymnasium.Env``, addressed on its own keys.
-
-    Args:
-        sim: the sim's name on the bus (``"c172"``).
-        bridge: the bridge's name; by default the first (by name) found on the bus.
-        instance: the instance's index on that bridge.
-        connect: Zenoh endpoints to connect to (default: the embedded router on this machine).
-        timeout: seconds to wait for a reply.
-        session: an open Zenoh session to use instead of opening one.
-    """
-
-    metadata = {"render_modes": []}  # noqa: RUF012  (Gymnasium's class attribute)
+class _RemoteInstance:
+    """What :class:`RemoteEnv` and :class:`RemoteParallelEnv` share: one instance of a bridge
+    found on the bus, and queries on its keys."""
 
     def __init__(
         self,
-        sim: str = "c172",
+        sim: str,
         bridge: str | None = None,
         instance: int = 0,
         connect: Sequence[str] = (DEFAULT_ROUTER_ENDPOINT,),
@@ -284,12 +274,49 @@ class RemoteEnv(gym.Env):
             raise
         self.bridge_info, self.instance = info, instance
         self._keys = self.bus.keys(info.bridge)
-        self.observation_space = box(info.observation_space)
-        self.action_space = box(info.action_space)
 
     def _call(self, verb: str, request: Message, reply_type: type[Message]) -> Any:
         key = self._keys.instance_verb(self.instance, verb)
         return self.bus.query_all([(self.bridge_info.bridge, key, request)], reply_type)[0]
+
+    def _step_call(self, verb: str, request: Message, reply_type: type[Message]) -> Any:
+        try:
+            return self._call(verb, request, reply_type)
+        except BridgeError as exc:
+            if exc.code == "not_reset":
+                raise RuntimeError("call reset() before step(), and after an episode ends") from exc
+            raise
+
+
+def _row(action: Any, what: str = "action") -> list[float]:
+    """An action as a JSON row; non-finite values raise ``ValueError`` before anything is sent."""
+    values = np.asarray(action, dtype=np.float64)
+    if not np.isfinite(values).all():
+        raise ValueError(f"{what} must be finite, got {values.tolist()}")
+    return values.ravel().tolist()
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+class RemoteEnv(_RemoteInstance, gym.Env):
+    """One bridged instance as a ``gymnasium.Env``, addressed on its own keys.
+
+    Args:
+        sim: the sim's name on the bus (``"c172"``).
+        bridge: the bridge's name; by default the first (by name) found on the bus.
+        instance: the instance's index on that bridge.
+        connect: Zenoh endpoints to connect to (default: the embedded router on this machine).
+        timeout: seconds to wait for a reply.
+        session: an open Zenoh session to use instead of opening one.
+    """
+
+    metadata = {"render_modes": []}  # noqa: RUF012  (Gymnasium's class attribute)
+
+    def __init__(self, sim: str = "c172", *args: Any, **kwargs: Any) -> None:
+        super().__init__(sim, *args, **kwargs)
+        self.observation_space = box(self.bridge_info.observation_space)
+        self.action_space = box(self.bridge_info.action_space)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
@@ -297,16 +324,7 @@ class RemoteEnv(gym.Env):
         return np.asarray(reply.observations[0], dtype=self.observation_space.dtype), reply.infos[0]
 
     def step(self, action: Any):
-        values = np.asarray(action, dtype=np.float64)
-        if not np.isfinite(values).all():
-            raise ValueError(f"action must be finite, got {values.tolist()}")
-        row = values.tolist()
-        try:
-            reply = self._call("step", StepRequest(actions=[row]), StepReply)
-        except BridgeError as exc:
-            if exc.code == "not_reset":
-                raise RuntimeError("call reset() before step(), and after an episode ends") from exc
-            raise
+        reply = self._step_call("step", StepRequest(actions=[_row(action)]), StepReply)
         obs = np.asarray(reply.observations[0], dtype=self.observation_space.dtype)
         return obs, reply.rewards[0], reply.terminated[0], reply.truncated[0], reply.infos[0]
 
@@ -326,42 +344,22 @@ class RemoteEnv(gym.Env):
     def pause(self, paused: bool = True) -> bool:
         return self._call("pause", PauseRequest(paused=paused), PauseReply).paused[0]
 
-    def close(self) -> None:
-        self.bus.close()
 
-
-class RemoteParallelEnv(ParallelEnv):
+class RemoteParallelEnv(_RemoteInstance, ParallelEnv):
     """One bridged instance of a multi-agent sim (``swarm``) as a PettingZoo ``ParallelEnv``:
     one ``step_agents`` round trip per step, every agent's action in, every agent's figures
     out. Arguments as :class:`RemoteEnv`'s."""
 
     metadata = {"name": "skybridge_remote_parallel_v0", "render_modes": []}  # noqa: RUF012
 
-    def __init__(
-        self,
-        sim: str = "swarm",
-        bridge: str | None = None,
-        instance: int = 0,
-        connect: Sequence[str] = (DEFAULT_ROUTER_ENDPOINT,),
-        prefix: str = DEFAULT_PREFIX,
-        timeout: float = 10.0,
-        discover_timeout: float = 5.0,
-        session: zenoh.Session | None = None,
-    ) -> None:
-        self.bus = Bus(sim, connect, prefix, timeout, session)
+    def __init__(self, sim: str = "swarm", *args: Any, **kwargs: Any) -> None:
+        super().__init__(sim, *args, **kwargs)
         try:
-            info = self.bus.discover([bridge] if bridge else None, discover_timeout)[0]
-            if not 0 <= instance < info.count:
-                raise ValueError(
-                    f"bridge {info.bridge} has instances 0..{info.count - 1}, not {instance}"
-                )
-            key = self.bus.keys(info.bridge).verb("agents")
-            agents = self.bus.query_all([(info.bridge, key, None)], AgentsInfo)[0]
+            calls = [(self.bridge_info.bridge, self._keys.verb("agents"), None)]
+            agents = self.bus.query_all(calls, AgentsInfo)[0]
         except BaseException:
             self.bus.close()
             raise
-        self.bridge_info, self.instance = info, instance
-        self._keys = self.bus.keys(info.bridge)
         self.possible_agents = list(agents.agents)
         self.agents: list[str] = []
         self._observation_spaces = dict(
@@ -377,10 +375,6 @@ class RemoteParallelEnv(ParallelEnv):
     def action_space(self, agent: str) -> gym.spaces.Box:
         return self._action_spaces[agent]
 
-    def _call(self, verb: str, request: Message, reply_type: type[Message]) -> Any:
-        key = self._keys.instance_verb(self.instance, verb)
-        return self.bus.query_all([(self.bridge_info.bridge, key, request)], reply_type)[0]
-
     def _observations(self, values: dict[str, list[float]]) -> dict[str, np.ndarray]:
         return {
             agent: np.asarray(obs, dtype=self._observation_spaces[agent].dtype)
@@ -393,25 +387,13 @@ class RemoteParallelEnv(ParallelEnv):
         return self._observations(reply.observations[0]), reply.infos[0]
 
     def step(self, actions: dict[str, Any]):
-        rows = {}
-        for agent, action in actions.items():
-            values = np.asarray(action, dtype=np.float64)
-            if not np.isfinite(values).all():
-                raise ValueError(f"{agent}: action must be finite, got {values.tolist()}")
-            rows[agent] = values.ravel().tolist()
-        try:
-            reply = self._call("step_agents", AgentsStepRequest(actions=[rows]), AgentsStepReply)
-        except BridgeError as exc:
-            if exc.code == "not_reset":
-                raise RuntimeError("call reset() before step(), and after an episode ends") from exc
-            raise
+        rows = {agent: _row(action, f"{agent}'s action") for agent, action in actions.items()}
+        request = AgentsStepRequest(actions=[rows])
+        reply = self._step_call("step_agents", request, AgentsStepReply)
         terminated, truncated = reply.terminated[0], reply.truncated[0]
         self.agents = [a for a in self.agents if not (terminated.get(a) or truncated.get(a))]
         observations = self._observations(reply.observations[0])
         return observations, reply.rewards[0], terminated, truncated, reply.infos[0]
-
-    def close(self) -> None:
-        self.bus.close()
 
 
 class RemoteVectorEnv(gym.vector.VectorEnv):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import socket
 import subprocess
 import sys
@@ -46,3 +47,15 @@ def wait_until(predicate, timeout: float = 10.0, interval: float = 0.02) -> bool
             return True
         time.sleep(interval)
     return predicate()
+
+
+def sigterm_once_written(command: list[str], path, timeout: float = 60.0) -> tuple[int, str]:
+    """Start ``command``, send it SIGTERM once ``path`` exists; its exit code and output."""
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert wait_until(path.is_file, timeout=timeout)
+        process.send_signal(signal.SIGTERM)
+        output, _ = process.communicate(timeout=timeout)
+    finally:
+        stop(process)
+    return process.returncode, output

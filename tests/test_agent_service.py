@@ -6,7 +6,6 @@ from __future__ import annotations
 import contextlib
 import json
 import queue
-import signal
 import subprocess
 import sys
 import threading
@@ -21,7 +20,7 @@ from bridge.client import RemoteEnv
 from bridge.protocol import AgentKeys, AgentStatus, AgentTarget, TrainingMetrics, decode, encode
 from bridge.session import open_session
 from sim.tasks import wrap_degrees
-from tests.bus import wait_until
+from tests.bus import sigterm_once_written, wait_until
 
 SHIPPED_POLICY = Path(__file__).parents[1] / "agent" / "policies" / "c172.pt"
 
@@ -113,12 +112,9 @@ def test_train_checkpoints_on_sigterm_and_resumes_the_step_count(tmp_path, route
         router_endpoint,
         *TRAIN_FAST,
     )
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     checkpoint = run_dir / "checkpoint.pt"
-    assert wait_until(checkpoint.is_file, timeout=60.0)
-    process.send_signal(signal.SIGTERM)
-    output, _ = process.communicate(timeout=60.0)
-    assert process.returncode == 0, output
+    returncode, output = sigterm_once_written(command, checkpoint)
+    assert returncode == 0, output
     assert "stopped by a signal" in output
     stopped = load_file(checkpoint, CHECKPOINT_FORMAT)
     assert stopped["global_step"] > 0

@@ -3,7 +3,6 @@ policy files, the train command (SIGTERM, resume, errors), the shipped swarm pol
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -25,7 +24,7 @@ from agent.maddpg import (
 )
 from agent.policy import load_file
 from sim import swarm
-from tests.bus import wait_until
+from tests.bus import sigterm_once_written
 
 POLICIES = Path(__file__).parents[1] / "agent" / "policies"
 FAST = {"num_envs": 10, "batch_size": 256, "learning_starts": 2000, "update_every": 10}
@@ -130,12 +129,9 @@ def test_train_command_checkpoints_on_sigterm_and_resumes(tmp_path, router_endpo
         "agent", "train", *common, *fast, "--steps", "100000000", "--run-dir", str(run_dir),
         "--checkpoint-every", "2", "--connect", router_endpoint,
     )  # fmt: skip
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     checkpoint = run_dir / "checkpoint.pt"
-    assert wait_until(checkpoint.is_file, timeout=60.0)
-    process.send_signal(signal.SIGTERM)
-    output, _ = process.communicate(timeout=60.0)
-    assert process.returncode == 0, output
+    returncode, output = sigterm_once_written(command, checkpoint)
+    assert returncode == 0, output
     assert "stopped by a signal" in output
     stopped = load_file(checkpoint, CHECKPOINT_FORMAT)
     step = stopped["counters"][0]
