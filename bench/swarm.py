@@ -6,7 +6,8 @@ For each experiment, MADDPG's policy from ``<runs>-<exp>/policy.pt`` (written by
 there first (``--steps``, seed 0). Each policy flies the same 100 seeded evaluation episodes
 (seeds 0-99, deterministic actions); the figure is the seed's, the accumulated reward per
 episode summed over the learning agents. The wall time is the training run's (its last record:
-steps / mean steps per second).
+steps / mean steps per second). One episode of each (seed 0) is written beside its policy as
+``<exp>.gif``.
 
 Then env steps per second (one step of one world, every follower acting) of the batched numpy
 worlds at several batch sizes beside the PettingZoo env stepped one world at a time, random
@@ -30,6 +31,7 @@ from rich.table import Table
 from agent import load_policy
 from agent.maddpg import MADDPG, evaluate, make_config
 from sim import swarm
+from sim.animation import save_gif
 
 EVAL_SEEDS = range(100)
 # The seed's targets for exp9 and exp10; the others are to land within 20 % of its figure.
@@ -64,6 +66,8 @@ def summary(experiments: list[str], runs: str, steps: int, console: Console) -> 
         run_dir = Path(f"{runs}-{name}")
         policy = load_policy(trained(name, run_dir, steps, console))
         returns = evaluate(policy, config, EVAL_SEEDS)
+        frames = swarm.record_episode(swarm.parallel_env(name), policy, seed=0)
+        save_gif(frames, run_dir / f"{name}.gif", fps=10)
         history = json.loads((run_dir / "history.json").read_text())
         last = history[-1] if history else {"global_step": 0, "steps_per_s": 1.0}
         wall = last["global_step"] / last["steps_per_s"]
