@@ -14,6 +14,7 @@ from agent import load_policy
 from bridge.client import BridgeRejected, Bus, RemoteEnv, RemoteParallelEnv
 from bridge.protocol import AgentsStepReply, AgentsStepRequest, ResetReply, ResetRequest
 from sim import swarm
+from sim.cli import main
 from tests.bus import start_bridge_process, stop
 
 AGENTS = ("agent_1", "agent_2", "agent_3")
@@ -51,9 +52,11 @@ def test_a_bridged_swarm_passes_the_api_test_and_matches_the_local_env(swarm_bri
         assert truncated == dict.fromkeys(remote.possible_agents, True)
         assert not any(terminated.values())
         np.testing.assert_array_equal(sorted(last), remote.possible_agents)
+        with pytest.raises(RuntimeError, match=r"call reset\(\)"):  # the episode is over
+            remote.step(dict.fromkeys(remote.possible_agents, np.zeros(5)))
 
 
-def test_one_step_agents_query_steps_every_instance_of_the_bridge(swarm_bridge):
+def test_one_step_agents_query_steps_every_instance_and_bad_steps_are_refused(swarm_bridge):
     with contextlib.ExitStack() as stack:
         bus = Bus("swarm", connect=[swarm_bridge])
         stack.callback(bus.close)
@@ -86,20 +89,18 @@ def test_one_step_agents_query_steps_every_instance_of_the_bridge(swarm_bridge):
                 [(info.bridge, keys.instance_verb(0, "step_agents"), short)], AgentsStepReply
             )
         # the bad queries moved nothing: the next good step matches the local world's
-        reply = bus.query_all([(info.bridge, keys.verb("step_agents"), request)], AgentsStepReply)[
-            0
-        ]
+        step_all = [(info.bridge, keys.verb("step_agents"), request)]
+        reply = bus.query_all(step_all, AgentsStepReply)[0]
         _, rewards, _ = local.step(swarm.action_to_force(np.array([[action] * 3] * 2)))
         assert reply.rewards[0]["agent_3"] == pytest.approx(rewards[0, 2])
-
-
-def test_the_single_agent_step_is_refused_on_a_multi_agent_bridge(swarm_bridge):
-    with contextlib.ExitStack() as stack:
+        # a single-agent step is refused
         env = RemoteEnv("swarm", connect=[swarm_bridge], discover_timeout=30)
         stack.callback(env.close)
         with pytest.raises(BridgeRejected, match="use step_agents"):
             env.step(np.zeros(5))
-        remote = RemoteParallelEnv("swarm", instance=1, connect=[swarm_bridge])
-        stack.callback(remote.close)
-        with pytest.raises(RuntimeError, match=r"call reset\(\)"):
-            remote.step(dict.fromkeys(remote.possible_agents, np.zeros(5)))
+
+
+def test_a_real_time_swarm_bridge_is_refused_clearly(router_endpoint, capsys):
+    args = ["bridge", "--sim", "swarm:exp9", "--realtime", "1", "--connect", router_endpoint]
+    assert main(args) == 2
+    assert "multi-agent sim: lockstep only" in capsys.readouterr().err

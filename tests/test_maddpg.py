@@ -24,6 +24,7 @@ from agent.maddpg import (
 )
 from agent.policy import load_file
 from sim import swarm
+from sim.cli import main
 from tests.bus import sigterm_once_written
 
 POLICIES = Path(__file__).parents[1] / "agent" / "policies"
@@ -158,14 +159,11 @@ def test_train_command_checkpoints_on_sigterm_and_resumes(tmp_path, router_endpo
         (["--sim", "swarm:exp1", "--set", "lr=1"], "unknown MADDPG settings"),
     ],
 )
-def test_train_command_rejects_bad_maddpg_input_with_a_clear_error(tmp_path, args, message):
-    result = subprocess.run(
-        skybridge("agent", "train", "--algo", "maddpg", "--run-dir", str(tmp_path), *args),
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
-    assert result.returncode == 2
-    assert message in result.stderr
-    assert "Traceback" not in result.stderr
+def test_train_command_rejects_bad_maddpg_input_with_a_clear_error(tmp_path, capsys, args, message):
+    code = main(["agent", "train", "--algo", "maddpg", "--run-dir", str(tmp_path), *args])
+    assert code == 2
+    assert message in " ".join(capsys.readouterr().err.split())  # rich wraps long lines
+    assert not any(tmp_path.iterdir())
 
 
 def test_the_documented_swarm_policy_command_runs_in_short_form(tmp_path):
