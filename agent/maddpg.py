@@ -23,9 +23,10 @@ losses are summed over agents, so this is exactly N separate networks and optimi
 cost of one. Observations of different sizes are zero-padded to the largest.
 
 Defaults are openai/maddpg's (lr 1e-2, gamma 0.95, batch 1024, 64 units, buffer 1e6, updates
-from 1024 * 25 transitions on, tau 0.01) except ``update_every``: the original runs one update
-every 100 env steps; 25 here, so that 1 M env steps give 40 k updates (the seed's 10 M steps
-gave the original 100 k).
+from 1024 * 25 transitions on, tau 0.01) except two: ``update_every``, one update every 100
+env steps in the original, is 25 here, so that 1 M env steps give 40 k updates (the seed's 10 M
+steps gave the original 100 k); and 50 worlds collect side by side (``num_envs``) where the
+original steps one env.
 """
 
 from __future__ import annotations

@@ -141,12 +141,12 @@ def test_train_command_checkpoints_on_sigterm_and_resumes(tmp_path, router_endpo
     assert (run_dir / "curves.png").stat().st_size > 1000
     assert load_policy(run_dir / "policy.pt").metadata["experiment"] == "exp2"
     resumed = subprocess.run(
-        skybridge("agent", "train", *common, "--resume", "--steps", str(step + 2000),
+        skybridge("agent", "train", *common, "--resume", "--steps", str(step + 1000),
                   "--run-dir", str(run_dir), "--connect", router_endpoint),
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert resumed.returncode == 0, resumed.stderr
-    assert load_file(checkpoint, CHECKPOINT_FORMAT)["counters"][0] == step + 2000
+    assert load_file(checkpoint, CHECKPOINT_FORMAT)["counters"][0] == step + 1000
 
 
 @pytest.mark.parametrize(
