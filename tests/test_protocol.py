@@ -5,6 +5,7 @@ import pytest
 
 from bridge.protocol import (
     MESSAGES,
+    AgentsStepRequest,
     Control,
     Keys,
     ProtocolError,
@@ -29,6 +30,7 @@ def test_every_message_has_a_valid_versioned_json_schema(message_type):
         StepRequest(actions=[[0.1, -0.2, 0.0, 1.0]], instances=[3], autoreset=True),
         ResetRequest(seeds=[1, None], options={"target": {"altitude_ft": 5000.0}}),
         Control(action=[0.0, 0.0, 0.0, 0.5]),
+        AgentsStepRequest(actions=[{"agent_1": [0.0, 1.0, 0.0, 0.0, 0.0]}], autoreset=True),
     ],
 )
 def test_encoded_messages_satisfy_their_json_schema_and_round_trip(message):
@@ -64,3 +66,16 @@ def test_keys_follow_the_documented_layout_and_refuse_wildcards():
     for bad in ("a/b", "**", "x?y", "@admin", ""):
         with pytest.raises(ValueError, match="must be"):
             Keys("c172", bad)
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b'{"actions": [{"agent_1": [1e999, 0, 0, 0, 0]}]}',
+        b'{"actions": [{"agent/1": [0, 0, 0, 0, 0]}]}',
+        b'{"actions": [[0, 1, 0, 0, 0]]}',
+    ],
+)
+def test_multi_agent_steps_reject_non_finite_actions_and_bad_agent_names(payload):
+    with pytest.raises(ProtocolError, match="invalid"):
+        decode(payload, AgentsStepRequest)
