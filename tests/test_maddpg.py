@@ -99,6 +99,17 @@ def test_a_short_maddpg_run_improves_exp1s_reward():
     assert after > before + 100  # a still policy earns ~23, a random one ~15; the seed 327
 
 
+def test_straight_through_updates_train_every_agent_of_exp10():
+    trainer = MADDPG(swarm.make_config("exp10"), make_config(**FAST, straight_through=True), 1)
+    before = [p.detach().clone() for p in trainer.actor.parameters()]
+    trainer.train(2500)
+    assert trainer.updates == 51
+    losses = trainer.history[-1]["losses"]
+    assert np.isfinite([losses["q_loss"], losses["p_loss"]]).all()
+    for old, new in zip(before, trainer.actor.parameters(), strict=True):
+        assert (old != new.detach()).flatten(1).any(1).all()  # every agent's slice moved
+
+
 def test_policy_files_map_observation_dicts_to_action_dicts(tmp_path):
     trainer = MADDPG(swarm.make_config("exp10"), make_config(num_envs=2), seed=3)
     path = trainer.save_policy(tmp_path / "p.pt", name="exp10-test")
