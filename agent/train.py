@@ -5,7 +5,8 @@ Writes into the run folder (default ``runs/train-<algo>-<time>``):
 
 * ``checkpoint.pt``: the whole training state, every ``--checkpoint-every`` updates, at the end
   and on SIGTERM / Ctrl-C (always write-then-rename: a crash never leaves a torn file);
-  ``--resume`` continues from it with the same networks, optimiser, normaliser and step count;
+  ``--resume`` continues from it with the same networks, optimiser, normaliser and step count
+  (MADDPG's checkpoint leaves out its replay buffer, which a resumed run refills);
 * ``policy.pt``: the actor and its normaliser, for ``agent fly`` / ``agent eval`` /
   :func:`agent.load_policy`;
 * ``curves.png`` and ``history.json``: return, time in band and losses per update.
