@@ -279,6 +279,9 @@ class _RemoteInstance:
         key = self._keys.instance_verb(self.instance, verb)
         return self.bus.query_all([(self.bridge_info.bridge, key, request)], reply_type)[0]
 
+    def close(self) -> None:
+        self.bus.close()
+
     def _step_call(self, verb: str, request: Message, reply_type: type[Message]) -> Any:
         try:
             return self._call(verb, request, reply_type)
@@ -294,9 +297,6 @@ def _row(action: Any, what: str = "action") -> list[float]:
     if not np.isfinite(values).all():
         raise ValueError(f"{what} must be finite, got {values.tolist()}")
     return values.ravel().tolist()
-
-    def close(self) -> None:
-        self.bus.close()
 
 
 class RemoteEnv(_RemoteInstance, gym.Env):

@@ -89,6 +89,8 @@ def test_remote_env_passes_gymnasium_check_env(router_endpoint, hosted):
     env = RemoteEnv("c172", bridge="checked", connect=[router_endpoint])
     check_env(env)
     env.close()
+    # Its own session is closed with it (a session left open keeps the process alive).
+    assert env.bus.session.is_closed()
 
 
 def test_stable_baselines3_trains_on_remote_env_unchanged(router_endpoint, hosted):
