@@ -1,4 +1,5 @@
-"""The networks every on-policy agent here uses: a diagonal Gaussian actor and a value critic.
+"""The networks every on-policy agent here uses: an actor (a diagonal Gaussian for continuous
+controls, or independent Bernoullis for on/off ones) and a value critic.
 
 The actor follows seed 002's design (a mean head and a standard-deviation head), with one
 independent Gaussian per action instead of one shared by all four: the standard deviation is
@@ -7,6 +8,10 @@ and explore after a target change. Sampled actions are *not* squashed: the env c
 [-1, 1] and the unclipped sample is what the log-probability is taken of (the 37 PPO details,
 continuous-action detail 5). Actor and critic are separate Tanh MLPs, orthogonally
 initialised (hidden sqrt(2), mean head 0.01, value head 1), as SB3 and CleanRL do.
+
+The Bernoulli actor is seed 000's: one sigmoid head per switch (for the drone, one per
+thruster), each sampled independently; its deterministic action switches on where the
+probability passes 0.5.
 """
 
 from __future__ import annotations
@@ -16,20 +21,27 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
-from torch.distributions import Normal
+from torch.distributions import Bernoulli, Distribution, Normal
 
 
 @dataclass(frozen=True)
 class NetworkConfig:
-    """Sizes of the actor and critic MLPs, and the range of the actor's standard deviation."""
+    """Sizes of the actor and critic MLPs, the actor's distribution (``"gaussian"`` or
+    ``"bernoulli"``, see :data:`ACTORS`) and the range of a Gaussian actor's standard
+    deviation."""
 
     hidden: tuple[int, ...] = (64, 64)
     init_std: float = 0.5
     min_std: float = 0.02
+    distribution: str = "gaussian"
 
     def __post_init__(self) -> None:
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError(f"hidden sizes must be positive, got {self.hidden}")
+        if self.distribution not in ACTORS:
+            raise ValueError(
+                f"unknown distribution {self.distribution!r}; expected one of {sorted(ACTORS)}"
+            )
         if not 0.0 < self.min_std < self.init_std:
             raise ValueError("need 0 < min_std < init_std")
 
@@ -72,6 +84,33 @@ class GaussianActor(nn.Module):
         return distribution.mean if deterministic else distribution.sample()
 
 
+class BernoulliActor(nn.Module):
+    """``obs -> Bernoulli(sigmoid(logits(obs)))``, one independent switch per action."""
+
+    def __init__(self, obs_dim: int, act_dim: int, config: NetworkConfig) -> None:
+        super().__init__()
+        self.trunk = mlp(obs_dim, config.hidden)
+        self.logits = layer(config.hidden[-1], act_dim, 0.01)
+
+    def forward(self, obs: torch.Tensor) -> Bernoulli:
+        return Bernoulli(logits=self.logits(self.trunk(obs)))
+
+    def act(self, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
+        distribution = self(obs)
+        return (distribution.probs > 0.5).float() if deterministic else distribution.sample()
+
+
+ACTORS: dict[str, type[GaussianActor | BernoulliActor]] = {
+    "gaussian": GaussianActor,
+    "bernoulli": BernoulliActor,
+}
+
+
+def make_actor(obs_dim: int, act_dim: int, config: NetworkConfig) -> nn.Module:
+    """The actor ``config.distribution`` names."""
+    return ACTORS[config.distribution](obs_dim, act_dim, config)
+
+
 class Critic(nn.Module):
     """``obs -> V(obs)``."""
 
@@ -88,13 +127,13 @@ class ActorCritic(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, config: NetworkConfig) -> None:
         super().__init__()
-        self.actor = GaussianActor(obs_dim, act_dim, config)
+        self.actor = make_actor(obs_dim, act_dim, config)
         self.critic = Critic(obs_dim, config)
 
     def evaluate(
         self, obs: torch.Tensor, actions: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Log-probabilities (summed over action dimensions), entropies and values."""
-        distribution = self.actor(obs)
+        distribution: Distribution = self.actor(obs)
         log_prob = distribution.log_prob(actions).sum(-1)
         return log_prob, distribution.entropy().sum(-1), self.critic(obs)

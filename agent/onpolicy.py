@@ -10,6 +10,12 @@ ignores its action and returns the reset observation with reward 0. So:
   termination cuts the return (``r + gamma * V(s') * (1 - terminated)``).
 * The reset steps are not transitions of the policy: they are masked out of every loss
   (``Rollout.valid``).
+* With ``complete_episodes`` (REINFORCE), the steps of episodes still running when the rollout
+  ends are masked out too, so with ``gae_lambda = 1`` every advantage is a Monte-Carlo return
+  minus the baseline, bootstrapped only where the time limit truncated the episode.
+
+Box actions are clipped to their bounds on the way to the env (the unclipped sample is what is
+stored); other spaces (``MultiBinary``) get the sample cast to their dtype.
 
 Targets and advantages are computed under ``torch.no_grad`` from stored values and are plain
 data in the losses: the critic's target does not move with the critic's own gradient step
@@ -57,6 +63,7 @@ class OnPolicyConfig:
     temporal_smoothness: float = 0.03
     spatial_smoothness: float = 0.03
     spatial_noise: float = 0.05
+    complete_episodes: bool = False
     network: NetworkConfig = field(default_factory=NetworkConfig)
 
     def __post_init__(self) -> None:
@@ -153,11 +160,13 @@ def gae(
 
 @dataclass
 class EpisodeStats:
-    """Episodes finished during collection: return, length and fraction of steps in band."""
+    """Episodes finished during collection: return, length, fraction of steps in band and,
+    from envs that report Gymnasium's ``is_success`` at the end of an episode, success."""
 
     returns: list[float] = field(default_factory=list)
     lengths: list[int] = field(default_factory=list)
     in_band: list[float] = field(default_factory=list)
+    successes: list[bool] = field(default_factory=list)
     failures: int = 0
 
     def summary(self) -> dict[str, float | None]:
@@ -171,6 +180,7 @@ class EpisodeStats:
             "mean_length": mean([float(n) for n in self.lengths]),
             "in_band_pct": None if in_band is None else 100.0 * in_band,
             "failures": self.failures,
+            "success_pct": 100.0 * mean(self.successes) if self.successes else None,
         }
 
 
@@ -179,6 +189,14 @@ def info_flags(infos: dict[str, Any], key: str, n: int) -> np.ndarray:
     if key not in infos:
         return np.zeros(n, dtype=bool)
     return np.asarray(infos[key], dtype=bool) & np.asarray(infos.get(f"_{key}", True), bool)
+
+
+def env_actions(space: gym.Space) -> Callable[[np.ndarray], np.ndarray]:
+    """How sampled actions go to an env with action space ``space``: clipped to a ``Box``,
+    cast to the dtype of anything else (a ``MultiBinary``'s 0/1 samples)."""
+    if isinstance(space, gym.spaces.Box):
+        return lambda actions: np.clip(actions, space.low, space.high)
+    return lambda actions: actions.astype(space.dtype)
 
 
 # (previous raw obs, raw obs, infos) -> a reward added to each env's: see agent.sims.
@@ -210,8 +228,7 @@ class RolloutCollector:
         self._return = np.zeros(n)
         self._length = np.zeros(n, dtype=np.int64)
         self._in_band = np.zeros(n, dtype=np.int64)
-        self.low = envs.single_action_space.low
-        self.high = envs.single_action_space.high
+        self.to_env = env_actions(envs.single_action_space)
 
     def collect(self, on_step: Callable[[], None] | None = None) -> tuple[Rollout, EpisodeStats]:
         config, n, t_max = self.config, self.envs.num_envs, self.config.n_steps
@@ -235,15 +252,13 @@ class RolloutCollector:
                 value_buf[t] = self.model.critic(obs_tensor).numpy()
             obs_buf[t], act_buf[t] = obs, action.numpy()
             valid_buf[t] = ~self.resetting
-            raw_obs, reward, terminated, truncated, infos = self.envs.step(
-                np.clip(act_buf[t], self.low, self.high)
-            )
+            raw_obs, reward, terminated, truncated, infos = self.envs.step(self.to_env(act_buf[t]))
             done = terminated | truncated
             shaped = (
                 reward if self.shaping is None else reward + self.shaping(self.obs, raw_obs, infos)
             )
             reward_buf[t], terminated_buf[t], done_buf[t] = shaped, terminated, done
-            self._track(reward, done, terminated, info_flags(infos, "in_band", n), stats)
+            self._track(reward, done, terminated, infos, stats)
             self.resetting = done
             self.obs = raw_obs
             obs = next_obs_buf[t] = self.normalizer(raw_obs)
@@ -253,6 +268,10 @@ class RolloutCollector:
                 on_step()
         with torch.no_grad():
             next_value_buf[-1] = self.model.critic(torch.from_numpy(obs)).numpy()
+        if config.complete_episodes:
+            # True where an episode ends at or after step t within this rollout.
+            ends_later = np.flip(np.logical_or.accumulate(np.flip(done_buf > 0, 0), 0), 0)
+            valid_buf &= ends_later
         advantages = gae(
             reward_buf,
             value_buf,
@@ -279,9 +298,13 @@ class RolloutCollector:
         reward: np.ndarray,
         done: np.ndarray,
         terminated: np.ndarray,
-        in_band: np.ndarray,
+        infos: dict[str, Any],
         stats: EpisodeStats,
     ) -> None:
+        n = len(done)
+        in_band = info_flags(infos, "in_band", n)
+        reports_success = "is_success" in infos
+        success = info_flags(infos, "is_success", n)
         live = ~self.resetting
         self._return += np.where(live, reward, 0.0)
         self._length += live
@@ -291,6 +314,8 @@ class RolloutCollector:
             stats.lengths.append(int(self._length[i]))
             stats.in_band.append(self._in_band[i] / max(1, self._length[i]))
             stats.failures += int(terminated[i])
+            if reports_success:
+                stats.successes.append(bool(success[i]))
         self._return[done] = 0.0
         self._length[done] = 0
         self._in_band[done] = 0

@@ -8,6 +8,9 @@ numbers and strings, loaded with ``weights_only=True`` (no pickled code runs on 
     policy = load_policy("agent/policies/c172.pt")
     action = policy.act(obs)                 # one observation -> one action
     actions = policy.act(batch_of_obs)       # (N, obs_dim) -> (N, act_dim)
+
+A Gaussian policy (the C172's) acts with floats in its action bounds; a Bernoulli policy (the
+drone's) with on/off bits, ints 0 or 1, one per switch.
 """
 
 from __future__ import annotations
@@ -21,25 +24,27 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
+from torch.distributions import Distribution
 
-from agent.networks import GaussianActor, NetworkConfig
+from agent.networks import NetworkConfig, make_actor
 from agent.normalization import RunningNormalizer
 
 POLICY_FORMAT = "skybridge-gaussian-policy/1"
+BERNOULLI_POLICY_FORMAT = "skybridge-bernoulli-policy/1"
+# The file format of each actor distribution (NetworkConfig.distribution).
+FORMATS = {"gaussian": POLICY_FORMAT, "bernoulli": BERNOULLI_POLICY_FORMAT}
 
 
-class GaussianPolicy:
-    """A Gaussian actor behind its frozen observation normaliser.
-
-    ``act`` takes one observation or a batch; the deterministic action is the Gaussian's mean.
-    Actions are clipped to the action bounds, as the env would clip them.
-    """
+class Policy:
+    """An actor behind its frozen observation normaliser; ``act`` takes one observation or a
+    batch. Subclasses choose the action from the actor's distribution."""
 
     batched = True
 
     def __init__(
         self,
-        actor: GaussianActor,
+        actor: nn.Module,
         normalizer: RunningNormalizer,
         low: np.ndarray,
         high: np.ndarray,
@@ -60,19 +65,40 @@ class GaussianPolicy:
         single = obs.ndim == 1
         batch = torch.from_numpy(self.normalizer(obs[None] if single else obs))
         with torch.no_grad():
-            distribution = self.actor(batch)
-            if deterministic:
-                action = distribution.mean
-            else:
-                noise = torch.randn(distribution.mean.shape, generator=self._generator)
-                action = distribution.mean + distribution.stddev * noise
-        action = np.clip(action.numpy(), self.low, self.high)
+            action = self._choose(self.actor(batch), deterministic)
         return action[0] if single else action
+
+    def _choose(self, distribution: Distribution, deterministic: bool) -> np.ndarray:
+        raise NotImplementedError
+
+
+class GaussianPolicy(Policy):
+    """A Gaussian actor's policy: the deterministic action is the Gaussian's mean. Actions are
+    clipped to the action bounds, as the env would clip them."""
+
+    def _choose(self, distribution: Distribution, deterministic: bool) -> np.ndarray:
+        if deterministic:
+            action = distribution.mean
+        else:
+            noise = torch.randn(distribution.mean.shape, generator=self._generator)
+            action = distribution.mean + distribution.stddev * noise
+        return np.clip(action.numpy(), self.low, self.high)
+
+
+class BernoulliPolicy(Policy):
+    """A Bernoulli actor behind its frozen normaliser: ``act`` returns one bit (int64 0 or 1)
+    per switch; the deterministic action switches on where the probability passes 0.5."""
+
+    def _choose(self, distribution: Distribution, deterministic: bool) -> np.ndarray:
+        probs = distribution.probs
+        if not deterministic:
+            return (torch.rand(probs.shape, generator=self._generator) < probs).long().numpy()
+        return (probs > 0.5).long().numpy()
 
 
 def save_policy(
     path: str | Path,
-    actor: GaussianActor,
+    actor: nn.Module,
     network: NetworkConfig,
     normalizer: RunningNormalizer,
     low: np.ndarray,
@@ -81,7 +107,7 @@ def save_policy(
 ) -> Path:
     """Write a policy file atomically (a temporary file in the same folder, then a rename)."""
     state = {
-        "format": POLICY_FORMAT,
+        "format": FORMATS[network.distribution],
         "network": dataclasses.asdict(network),
         "obs_dim": int(normalizer.mean.shape[0]),
         "act_dim": int(low.shape[0]),
@@ -128,20 +154,24 @@ def load_file(path: str | Path, expected_format: str | tuple[str, ...]) -> dict[
     return state
 
 
-def _load_gaussian(state: dict[str, Any]) -> GaussianPolicy:
-    network = NetworkConfig(**{**state["network"], "hidden": tuple(state["network"]["hidden"])})
-    actor = GaussianActor(state["obs_dim"], state["act_dim"], network)
-    actor.load_state_dict(state["actor"])
-    normalizer = RunningNormalizer.from_tensors(state["normalizer"])
-    return GaussianPolicy(
-        actor, normalizer, state["low"].numpy(), state["high"].numpy(), state["metadata"]
-    )
+def _loader(policy_class: type[Policy]) -> Callable[[dict[str, Any]], Policy]:
+    def load(state: dict[str, Any]) -> Policy:
+        network = NetworkConfig(**{**state["network"], "hidden": tuple(state["network"]["hidden"])})
+        actor = make_actor(state["obs_dim"], state["act_dim"], network)
+        actor.load_state_dict(state["actor"])
+        normalizer = RunningNormalizer.from_tensors(state["normalizer"])
+        return policy_class(
+            actor, normalizer, state["low"].numpy(), state["high"].numpy(), state["metadata"]
+        )
+
+    return load
 
 
 # Each kind of policy file, by its format string: how to build the object that acts from the
 # loaded state. A new kind of policy adds its format here.
 POLICY_LOADERS: dict[str, Callable[[dict[str, Any]], Any]] = {
-    POLICY_FORMAT: _load_gaussian,
+    POLICY_FORMAT: _loader(GaussianPolicy),
+    BERNOULLI_POLICY_FORMAT: _loader(BernoulliPolicy),
 }
 
 

@@ -5,7 +5,7 @@ bounded. A new sim adds one :class:`AgentSim` here."""
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -69,7 +69,9 @@ C172_PROGRESS_CAP = 0.02
 
 @dataclass(frozen=True)
 class AgentSim:
-    """How to train a policy for one sim."""
+    """How to train a policy for one sim: which algorithms (agent.trainer.ALGORITHMS) learn
+    it, with which of their settings changed for it (``settings[algo]``, under any
+    ``--set``)."""
 
     name: str
     train_variant: str
@@ -77,11 +79,48 @@ class AgentSim:
     observation_bounds: tuple[tuple[float, float], ...] | None = None
     magnitudes: tuple[tuple[int, int], ...] = ()
     shaping: Shaping | None = None
+    algos: tuple[str, ...] = ("a2c", "ppo")
+    settings: dict[str, dict[str, Any]] = field(default_factory=dict)
+    variants: tuple[str, ...] = ()  # empty: make_envs checks the variant itself
 
 
 def _c172_envs(variant: str, num_envs: int) -> gym.vector.VectorEnv:
     return gym.make_vec(sim.C172_ENV_ID, num_envs, vectorization_mode="sync", task=variant)
 
+
+def _drone_envs(variant: str, num_envs: int) -> gym.vector.VectorEnv:
+    return gym.make_vec(sim.DRONE_ENV_ID, num_envs, **DRONE_VARIANTS[variant])
+
+
+# The drone's tasks: seed 000's random platform, with a random spawn (the harder task, the
+# default) or its fixed spawn at (400, 100).
+DRONE_VARIANTS: dict[str, dict[str, Any]] = {
+    "random": {"random_spawn": True},
+    "fixed-spawn": {"random_spawn": False},
+}
+
+# The drone learns from the numpy batch: many drones a step, small Bernoulli networks. The
+# TD(0) actor-critic updates on every step of 64 drones (seed 000's per-step updates, batched).
+_DRONE_NETWORK = {"distribution": "bernoulli", "hidden": [64, 64]}
+_DRONE_COMMON = {
+    "network": _DRONE_NETWORK,
+    "temporal_smoothness": 0.0,
+    "spatial_smoothness": 0.0,
+    "ent_coef": 0.01,
+}
+DRONE_SETTINGS: dict[str, dict[str, Any]] = {
+    "ppo": {
+        **_DRONE_COMMON,
+        "num_envs": 256,
+        "n_steps": 64,
+        "minibatch_size": 4096,
+        "epochs": 4,
+        "learning_rate": 1e-3,
+    },
+    "gae": {**_DRONE_COMMON, "num_envs": 256, "n_steps": 16, "learning_rate": 1e-3},
+    "ac": {**_DRONE_COMMON, "num_envs": 256, "learning_rate": 1e-3},
+    "reinforce": {**_DRONE_COMMON, "num_envs": 64, "learning_rate": 1e-3},
+}
 
 AGENT_SIMS: dict[str, AgentSim] = {
     "c172": AgentSim(
@@ -92,6 +131,14 @@ AGENT_SIMS: dict[str, AgentSim] = {
         magnitudes=C172_MAGNITUDES,
         shaping=c172_progress,
     ),
+    "drone": AgentSim(
+        name="drone",
+        train_variant="random",
+        make_envs=_drone_envs,
+        algos=("reinforce", "ac", "gae", "ppo"),
+        settings=DRONE_SETTINGS,
+        variants=tuple(DRONE_VARIANTS),
+    ),
 }
 
 
@@ -101,4 +148,8 @@ def parse_agent_sim(text: str) -> tuple[AgentSim, str]:
     if name not in AGENT_SIMS:
         raise ValueError(f"unknown sim {name!r}; agents learn {sorted(AGENT_SIMS)}")
     agent_sim = AGENT_SIMS[name]
+    if variant and agent_sim.variants and variant not in agent_sim.variants:
+        raise ValueError(
+            f"unknown {name} variant {variant!r}; expected one of {list(agent_sim.variants)}"
+        )
     return agent_sim, variant or agent_sim.train_variant

@@ -1,4 +1,6 @@
-"""``skybridge agent train``: train A2C or PPO, in-process or over the bus.
+"""``skybridge agent train``: train an on-policy agent, in-process or over the bus.
+
+The C172 learns with a2c or ppo; the drone with reinforce, ac, gae or ppo (agent.trainer).
 
 Writes into the run folder (default ``runs/train-<algo>-<time>``):
 
@@ -29,7 +31,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from agent.plots import plot_training
 from agent.sims import parse_agent_sim
-from agent.trainer import Trainer, load_checkpoint, make_config
+from agent.trainer import ALGORITHMS, Trainer, load_checkpoint, make_config
 from bridge.cli import add_bus_arguments, open_bus_session, stop_on_signals
 from bridge.client import RemoteVectorEnv
 from bridge.protocol import AgentKeys, TrainingMetrics, encode
@@ -42,7 +44,7 @@ POLICY_NAME = "policy.pt"
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "train",
-        help="train A2C or PPO on a sim, in-process or over the bus (--remote)",
+        help="train an on-policy agent on a sim, in-process or over the bus (--remote)",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -50,9 +52,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--sim",
         default="c172",
         metavar="NAME[:VARIANT]",
-        help="sim and task variant to train on (default c172, on its 'hold-short' task)",
+        help="sim and task variant to train on (default c172, on its 'hold-short' task; "
+        "drone: its 'random' spawn, or 'fixed-spawn')",
     )
-    parser.add_argument("--algo", choices=("a2c", "ppo"), default="ppo", help="default ppo")
+    parser.add_argument(
+        "--algo",
+        choices=sorted(ALGORITHMS),
+        default="ppo",
+        help="default ppo; c172: a2c or ppo; drone: reinforce, ac, gae or ppo",
+    )
     parser.add_argument(
         "--remote",
         action="store_true",
@@ -61,7 +69,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--steps", type=int, default=1_000_000, help="total environment steps (default 1e6)"
     )
-    parser.add_argument("--num-envs", type=int, default=None, help="parallel envs (default 16)")
+    parser.add_argument(
+        "--num-envs", type=int, default=None, help="parallel envs (default 16; drone 64-256)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of networks and envs")
     parser.add_argument(
         "--set",
@@ -124,7 +134,11 @@ def build(args: argparse.Namespace, stack: contextlib.ExitStack) -> tuple[Traine
         state = load_checkpoint(checkpoint)
         num_envs = state["config"]["num_envs"]
     else:
-        overrides = parse_overrides(args.set)
+        if args.algo not in agent_sim.algos:
+            raise ValueError(
+                f"{agent_sim.name} learns with {list(agent_sim.algos)}, not {args.algo}"
+            )
+        overrides = {**agent_sim.settings.get(args.algo, {}), **parse_overrides(args.set)}
         if args.num_envs is not None:
             overrides["num_envs"] = args.num_envs
         config = make_config(args.algo, **overrides)
@@ -221,6 +235,11 @@ def run(args: argparse.Namespace) -> int:
 def describe(record: dict[str, Any]) -> str:
     if record["mean_return"] is None:
         return f"{record['steps_per_s']:,.0f} steps/s"
+    if record.get("success_pct") is not None:
+        return (
+            f"return {record['mean_return']:.1f}  success {record['success_pct']:.0f}%  "
+            f"{record['steps_per_s']:,.0f} steps/s"
+        )
     return (
         f"return {record['mean_return']:.1f}  in band {record['in_band_pct']:.0f}%  "
         f"failures {record['failures']}  {record['steps_per_s']:,.0f} steps/s"

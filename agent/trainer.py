@@ -1,4 +1,10 @@
-"""Training A2C or PPO on any vector env, with checkpoints that resume exactly.
+"""Training the on-policy algorithms on any vector env, with checkpoints that resume exactly.
+
+Every algorithm is the A2C or the PPO update rule with its own defaults (:data:`ALGORITHMS`):
+``reinforce`` is REINFORCE with a learned baseline (A2C's single gradient step on complete
+episodes' Monte-Carlo returns, ``gae_lambda = 1``); ``ac`` the one-step actor-critic (the TD
+error as advantage: ``gae_lambda = 0``, one step per update); ``gae`` actor-critic with
+GAE(0.95); ``a2c`` and ``ppo`` as documented in their modules.
 
 :class:`Trainer` owns the networks, the observation normaliser, the update rule and the
 counters; :meth:`Trainer.train` alternates rollouts and updates until a step budget is spent
@@ -31,7 +37,14 @@ from agent.policy import atomic_save, load_file, save_policy
 from agent.ppo import PPO, PPOConfig
 
 CHECKPOINT_FORMAT = "skybridge-checkpoint/1"
-CONFIGS: dict[str, type[OnPolicyConfig]] = {"a2c": A2CConfig, "ppo": PPOConfig}
+# Each algorithm: its config class (which picks the update rule) and its defaults.
+ALGORITHMS: dict[str, tuple[type[OnPolicyConfig], dict[str, Any]]] = {
+    "a2c": (A2CConfig, {}),
+    "ppo": (PPOConfig, {}),
+    "reinforce": (A2CConfig, {"gae_lambda": 1.0, "complete_episodes": True, "n_steps": 256}),
+    "ac": (A2CConfig, {"gae_lambda": 0.0, "n_steps": 1}),
+    "gae": (A2CConfig, {"gae_lambda": 0.95}),
+}
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
@@ -40,19 +53,21 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
 
 def make_config(algo: str, **overrides: Any) -> OnPolicyConfig:
-    """The default config of ``algo`` (``"a2c"`` or ``"ppo"``) with ``overrides``."""
-    if algo not in CONFIGS:
-        raise ValueError(f"unknown algorithm {algo!r}; expected one of {sorted(CONFIGS)}")
+    """The default config of ``algo`` (one of :data:`ALGORITHMS`) with ``overrides``."""
+    if algo not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {algo!r}; expected one of {sorted(ALGORITHMS)}")
+    config_class, defaults = ALGORITHMS[algo]
+    overrides = {**defaults, **overrides}
     network = overrides.pop("network", None)
     if isinstance(network, dict):
         network = NetworkConfig(**{**network, "hidden": tuple(network.get("hidden", (64, 64)))})
-    fields = {f.name for f in dataclasses.fields(CONFIGS[algo])}
+    fields = {f.name for f in dataclasses.fields(config_class)}
     unknown = sorted(set(overrides) - fields)
     if unknown:
         raise ValueError(f"unknown {algo} settings {unknown}; expected some of {sorted(fields)}")
     if network is not None:
         overrides["network"] = network
-    return CONFIGS[algo](**overrides)
+    return config_class(**overrides)
 
 
 class Trainer:
@@ -183,12 +198,15 @@ class Trainer:
     def save_policy(self, path: str | Path, **metadata: Any) -> Path:
         """Write the actor and the normaliser as a policy file (see :mod:`agent.policy`)."""
         space = self.envs.single_action_space
+        # A Box's bounds; on/off actions (MultiBinary) lie in [0, 1].
+        low = np.asarray(getattr(space, "low", np.zeros(space.shape)))
+        high = np.asarray(getattr(space, "high", np.ones(space.shape)))
         return save_policy(
             path,
             self.model.actor,
             self.config.network,
             self.normalizer,
-            np.asarray(space.low),
-            np.asarray(space.high),
+            low,
+            high,
             {"algo": self.algo, "seed": self.seed, "global_step": self.global_step, **metadata},
         )
