@@ -69,7 +69,7 @@ FIXED_SPAWN = (400.0, 100.0)
 FIXED_PLATFORM = (400.0, 500.0)
 MAX_STEPS = 500
 
-LANDING_REWARD, FAILURE_REWARD, STEP_COST = 10.0, -10.0, 0.01
+LANDING_REWARD, FAILURE_REWARD, STEP_COST = 10.0, -10.0, 0.05
 
 OBSERVATION_NAMES = (
     "x",
@@ -264,9 +264,13 @@ class DroneBatch:
 
 def check_actions(actions: Any, n: int) -> np.ndarray:
     """``actions`` as an ``(n, 3)`` array of thruster bits; ``ValueError`` for anything else."""
-    array = np.asarray(actions)
+    message = f"actions must be {n} x 3 thruster bits (0 or 1), got {actions!r}"
+    try:
+        array = np.asarray(actions)
+    except ValueError:  # ragged rows
+        raise ValueError(message) from None
     if array.shape != (n, 3) or not ((array == 0) | (array == 1)).all():
-        raise ValueError(f"actions must be {n} x 3 thruster bits (0 or 1), got {array.tolist()}")
+        raise ValueError(message)
     return array
 
 
