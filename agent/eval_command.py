@@ -1,4 +1,5 @@
-"""``skybridge agent eval``: a policy beside the PID baseline on the seeded scenario suite."""
+"""``skybridge agent eval``: a C172 policy beside the PID baseline on the seeded scenario
+suite, or a drone policy's landing success over seeded episodes (``--sim drone``)."""
 
 from __future__ import annotations
 
@@ -16,20 +17,38 @@ from agent.evaluation import (
     evaluate_suite,
     render_table,
 )
+from agent.landing import episode_frames, evaluate_landing
 from agent.policy import load_policy
+from sim.animation import save_gif
+
+DRONE_POLICY = Path("agent/policies/drone-ppo.pt")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "eval",
-        help="evaluate a policy beside the PID baseline on the seeded scenarios S1-S3",
-        description="Fly a policy and the classical PID baseline over the same seeded episodes "
-        "of each scenario (S1: the seed task; S2: 8 target steps in 10 minutes; S3: S2 in "
-        "moderate turbulence and 15 kt wind) and print one table of their figures "
-        "(definitions: agent/evaluation.py).",
+        help="evaluate a C172 policy beside the PID baseline on the seeded scenarios S1-S3, "
+        "or a drone policy's landing success (--sim drone)",
+        description="C172 (default): fly a policy and the classical PID baseline over the same "
+        "seeded episodes of each scenario (S1: the seed task; S2: 8 target steps in 10 minutes; "
+        "S3: S2 in moderate turbulence and 15 kt wind) and print one table of their figures "
+        "(definitions: agent/evaluation.py). Drone (--sim drone): fly the policy "
+        "deterministically over seeded episodes with a random platform and spawn (episode k: "
+        "seed FIRST_SEED + k), print how they ended, and with --gif draw the first one.",
     )
-    parser.add_argument("--policy", type=Path, required=True, help="a policy file (policy.pt)")
-    parser.add_argument("--episodes", type=int, default=100, help="per scenario (default 100)")
+    parser.add_argument("--sim", choices=("c172", "drone"), default="c172", help="default c172")
+    parser.add_argument(
+        "--policy",
+        type=Path,
+        default=None,
+        help=f"a policy file (policy.pt); required for the c172, drone default {DRONE_POLICY}",
+    )
+    parser.add_argument(
+        "--episodes", type=int, default=None, help="per scenario (default 100; drone 1000)"
+    )
+    parser.add_argument(
+        "--gif", type=Path, default=None, metavar="PATH", help="drone: an animated GIF of episode 0"
+    )
     parser.add_argument(
         "--scenarios",
         nargs="+",
@@ -46,6 +65,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     console, errors = Console(stderr=args.json), Console(stderr=True)
+    if args.sim == "drone":
+        return run_drone(args, console, errors)
+    if args.policy is None or args.gif is not None:
+        errors.print("[red]error:[/red] the c172 needs --policy and draws no --gif")
+        return 2
+    args.episodes = 100 if args.episodes is None else args.episodes
     if args.episodes < 1 or args.workers < 1:
         errors.print("[red]error:[/red] --episodes and --workers must be >= 1")
         return 2
@@ -76,4 +101,36 @@ def run(args: argparse.Namespace) -> int:
     console.print(
         "acceptance: all met" if not failed else f"acceptance: not met: {', '.join(failed)}"
     )
+    return 0
+
+
+def run_drone(args: argparse.Namespace, console: Console, errors: Console) -> int:
+    episodes = 1000 if args.episodes is None else args.episodes
+    if episodes < 1:
+        errors.print("[red]error:[/red] --episodes must be >= 1")
+        return 2
+    try:
+        policy = load_policy(args.policy or DRONE_POLICY)
+        report = evaluate_landing(policy, episodes, args.first_seed)
+    except ValueError as exc:  # not a drone policy file, or one whose actions are not bits
+        errors.print(f"[red]error:[/red] {exc}")
+        return 2
+    result = {"policy": policy.name, **report.to_json()}
+    if args.gif is not None:
+        frames, ending = episode_frames(policy, args.first_seed)
+        result["gif"] = {"path": str(save_gif(frames, args.gif, fps=30)), "ending": ending}
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=1))
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    console.print(
+        f"{policy.name}: landed {report.landed_pct:.1f}% of {episodes} episodes "
+        f"(seeds {args.first_seed}..{args.first_seed + episodes - 1}); crashed "
+        f"{report.crashed_pct:.1f}%, out of fuel {report.out_of_fuel_pct:.1f}%, out of bounds "
+        f"{report.out_of_bounds_pct:.1f}%, time limit {report.time_limit_pct:.1f}%"
+    )
+    if "gif" in result:
+        console.print(f"episode {args.first_seed}: {result['gif']['ending']}, {args.gif}")
     return 0

@@ -13,6 +13,7 @@ import numpy as np
 
 import sim
 from agent.onpolicy import Shaping, info_flags
+from sim.drone import VARIANTS as DRONE_VARIANTS
 
 # How a C172 policy sees the 11 observations (see agent.normalization). Altitude errors beyond
 # +-300 ft and heading errors beyond +-45 deg look like the seed task's largest initial offsets,
@@ -91,13 +92,6 @@ def _c172_envs(variant: str, num_envs: int) -> gym.vector.VectorEnv:
 def _drone_envs(variant: str, num_envs: int) -> gym.vector.VectorEnv:
     return gym.make_vec(sim.DRONE_ENV_ID, num_envs, **DRONE_VARIANTS[variant])
 
-
-# The drone's tasks: seed 000's random platform, with a random spawn (the harder task, the
-# default) or its fixed spawn at (400, 100).
-DRONE_VARIANTS: dict[str, dict[str, Any]] = {
-    "random": {"random_spawn": True},
-    "fixed-spawn": {"random_spawn": False},
-}
 
 # The drone learns from the numpy batch: many drones a step, small Bernoulli networks. The
 # TD(0) actor-critic updates on every step of 64 drones (seed 000's per-step updates, batched).

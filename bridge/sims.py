@@ -12,8 +12,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 
 from sim.c172 import POSE_FIELDS, C172Env, action_to_controls
+from sim.drone import VARIANTS as DRONE_VARIANTS
+from sim.drone import DroneEnv
 from sim.tasks import TASKS
 
 
@@ -58,6 +61,27 @@ def _validate_c172_action(env: gym.Env, action: list[float]) -> None:
     action_to_controls(action)
 
 
+class ThrusterBits(gym.ActionWrapper):
+    """The drone's ``MultiBinary(3)`` thrusters as the ``Box`` the bus carries: three floats,
+    each 0.0 or 1.0 (``_validate_drone_action`` refuses anything else)."""
+
+    def __init__(self, env: DroneEnv) -> None:
+        super().__init__(env)
+        self.action_space = gym.spaces.Box(0.0, 1.0, shape=(3,), dtype=np.float32)
+
+    def action(self, action: Any) -> np.ndarray:
+        return np.asarray(action, dtype=np.int64)
+
+
+def _drone(variant: str) -> gym.Env:
+    return ThrusterBits(DroneEnv(**DRONE_VARIANTS[variant]))
+
+
+def _validate_drone_action(env: gym.Env, action: list[float]) -> None:
+    if any(value not in (0.0, 1.0) for value in action):
+        raise ValueError(f"drone thrusters are bits (0.0 or 1.0), got {action}")
+
+
 SIMS: dict[str, SimSpec] = {
     "c172": SimSpec(
         name="c172",
@@ -70,6 +94,16 @@ SIMS: dict[str, SimSpec] = {
         neutral_action=(0.0, 0.0, 0.0, 0.0),
         pose_fields=POSE_FIELDS,
         target_fields=("heading_deg", "altitude_ft"),
+    ),
+    "drone": SimSpec(
+        name="drone",
+        variants=tuple(DRONE_VARIANTS),
+        default_variant="random",
+        make=_drone,
+        agent_hz=lambda env: 60.0,  # one step is one frame of the seed's 60 FPS game
+        telemetry=lambda env: env.unwrapped.telemetry(),
+        validate_action=_validate_drone_action,
+        neutral_action=(0.0, 0.0, 0.0),
     ),
 }
 

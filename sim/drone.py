@@ -93,6 +93,13 @@ OBSERVATION_NAMES = (
 OBSERVATION_SPACE = gym.spaces.Box(-10.0, 10.0, shape=(15,), dtype=np.float32)
 ACTION_SPACE = gym.spaces.MultiBinary(3)
 
+# The tasks, by name: seed 000's random platform with a random spawn (the harder task, the
+# default) or with its fixed spawn at (400, 100). Options of DroneEnv and DroneVectorEnv.
+VARIANTS: dict[str, dict[str, Any]] = {
+    "random": {"random_spawn": True},
+    "fixed-spawn": {"random_spawn": False},
+}
+
 # Why an episode ended, by code (0 = still flying).
 REASONS = ("", "landed", "crashed", "out_of_fuel", "out_of_bounds", "time_limit")
 

@@ -43,7 +43,8 @@ def test_one_frame_of_each_thruster_matches_the_seed_physics():
     assert b.y == pytest.approx(300 - 0.297)
     assert b.vx == 0.0
     assert b.fuel == 998
-    assert obs[3] == pytest.approx(-0.0297) and obs[6] == pytest.approx(0.998)
+    assert obs[3] == pytest.approx(-0.0297)
+    assert obs[6] == pytest.approx(0.998)
 
     env = placed(x=400, y=300, px=100, py=500, angle=30)
     env.step(MAIN)
@@ -72,9 +73,11 @@ def test_thrusters_need_fuel_and_an_empty_tank_ends_the_episode():
     env = placed(x=400, y=300, px=100, py=500, fuel=1)
     _, reward, terminated, truncated, info = env.step((1, 1, 1))
     # Main fires on the last unit (fuel 1 -> -1, clamped to 0); the side thrusters cannot.
-    assert env.batch.fuel == 0.0 and env.batch.omega == 0.0
+    assert env.batch.fuel == 0.0
+    assert env.batch.omega == 0.0
     assert env.batch.vy == pytest.approx(-0.297)
-    assert terminated and not truncated
+    assert terminated
+    assert not truncated
     assert info == {"is_success": False, "termination_reason": "out_of_fuel"}
     assert reward < FAILURE_REWARD + 1
 
@@ -84,9 +87,11 @@ def test_landing_needs_the_bottom_centre_on_the_platform_slow_and_upright():
     # it is 6.7 px inside the 20 px tall platform, at 1.29 px/frame.
     env = placed(x=400, y=300 - 10 - 8, vy=1.0, px=400, py=300)
     obs, reward, terminated, truncated, info = env.step(NONE)
-    assert terminated and not truncated
+    assert terminated
+    assert not truncated
     assert info == {"is_success": True, "termination_reason": "landed"}
-    assert obs[13] == 1.0 and obs[14] == 0.0
+    assert obs[13] == 1.0
+    assert obs[14] == 0.0
     assert reward > LANDING_REWARD - 1
 
     # 49 px off centre still lands; 52 px misses (the platform is 100 px wide).
@@ -103,11 +108,14 @@ def test_landing_needs_the_bottom_centre_on_the_platform_slow_and_upright():
 def test_the_ground_and_the_window_edges_crash_the_drone():
     env = placed(x=400, y=549, vy=2.0, px=100, py=300)
     obs, reward, terminated, _, info = env.step(NONE)
-    assert terminated and info["termination_reason"] == "crashed" and obs[14] == 1.0
+    assert terminated
+    assert info["termination_reason"] == "crashed"
+    assert obs[14] == 1.0
     assert reward < FAILURE_REWARD + 1
     env = placed(x=-49, y=300, vx=-2.0, px=400, py=300)
     _, _, terminated, _, info = env.step(NONE)
-    assert terminated and info["termination_reason"] == "out_of_bounds"
+    assert terminated
+    assert info["termination_reason"] == "out_of_bounds"
     # The ground line is 50 px above the window's bottom edge: y = 550 does not crash.
     assert not placed(x=400, y=549, vy=0.7, px=100, py=300).step(NONE)[2]
 
@@ -118,7 +126,8 @@ def test_the_time_limit_truncates_and_does_not_terminate():
     for step in range(5):
         _, _, terminated, truncated, info = env.step((step % 2, 0, 0))
         assert not terminated
-    assert truncated and info == {"is_success": False, "truncation_reason": "time_limit"}
+    assert truncated
+    assert info == {"is_success": False, "truncation_reason": "time_limit"}
 
 
 def test_the_reward_is_bounded_and_ends_with_the_landing_or_failure_bonus():
@@ -142,9 +151,11 @@ def test_gymnasium_make_passes_check_env_and_make_vec_gives_the_numpy_batch():
     assert env.action_space == gym.spaces.MultiBinary(3)
     assert env.observation_space.shape == (15,)
     envs = gym.make_vec(sim.DRONE_ENV_ID, num_envs=8)
-    assert isinstance(envs, DroneVectorEnv) and envs.num_envs == 8
+    assert isinstance(envs, DroneVectorEnv)
+    assert envs.num_envs == 8
     obs, _ = envs.reset(seed=0)
-    assert obs.shape == (8, 15) and obs.dtype == np.float32
+    assert obs.shape == (8, 15)
+    assert obs.dtype == np.float32
 
 
 def test_the_vector_env_equals_n_single_envs_with_the_same_seeds():
@@ -197,7 +208,8 @@ def test_frames_show_the_world_and_make_a_gif(tmp_path):
         env.step(MAIN)
         frames.append(env.render())
     frame = frames[-1]
-    assert frame.shape == (300, 400, 3) and frame.dtype == np.uint8
+    assert frame.shape == (300, 400, 3)
+    assert frame.dtype == np.uint8
     colours = {tuple(c) for c in frame.reshape(-1, 3)}
     assert {(135, 206, 235), (90, 160, 60), (60, 60, 60), (200, 40, 40), (255, 170, 0)} <= colours
     # The drone's body sits where its state says, at half scale.
