@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint format bench policy clean
+.PHONY: demo test lint format bench policy drone-policies clean
 
 demo: $(STAMP)
 	$(BIN)/skybridge demo
@@ -35,6 +35,17 @@ POLICY_STEPS ?= 400000
 policy: $(STAMP)
 	$(BIN)/skybridge agent train --sim c172:hold-short --algo ppo --seed 0 --quiet \
 		--steps $(POLICY_STEPS) --run-dir $(POLICY_RUN) --export $(POLICY_OUT)
+
+# The shipped drone policies, one per algorithm, seed 0, on the random platform and spawn, each
+# for its budget in agent.sims.DRONE_STEPS unless DRONE_STEPS is set (deterministic: the same
+# command writes the same files).
+DRONE_POLICY_DIR ?= agent/policies
+DRONE_RUNS ?= runs/policy-drone
+DRONE_STEPS ?=
+drone-policies: $(STAMP)
+	$(foreach algo,reinforce ac gae ppo,$(BIN)/skybridge agent train --sim drone --algo $(algo) \
+		--seed 0 --quiet $(if $(DRONE_STEPS),--steps $(DRONE_STEPS)) --run-dir $(DRONE_RUNS)/$(algo) \
+		--export $(DRONE_POLICY_DIR)/drone-$(algo).pt &&) true
 
 # The CPU build of PyTorch goes in first, pinned: an unpinned torch would pull a CUDA build.
 $(STAMP): pyproject.toml

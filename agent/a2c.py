@@ -1,4 +1,4 @@
-"""Advantage actor-critic (A2C) with a diagonal Gaussian policy.
+"""Advantage actor-critic (A2C), with a diagonal Gaussian or a Bernoulli policy.
 
 One update per rollout of ``num_envs x n_steps`` transitions (collected by
 :class:`agent.onpolicy.RolloutCollector`, which also computes the GAE(lambda) advantages and
@@ -11,6 +11,23 @@ with the global gradient norm clipped to ``max_grad_norm``. ``gae_lambda = 1`` g
 n-step returns of the original A2C; the default 0.95 trades a little bias for much less
 variance. Adam with eps 1e-5 replaces SB3's RMSprop: on this task it is no slower and far less
 sensitive to the learning rate.
+
+The same update is REINFORCE with a learned baseline (``gae_lambda = 1`` on complete episodes),
+the one-step actor-critic (``gae_lambda = 0``: the advantage is the TD error
+``r + gamma V(s') - V(s)``) and actor-critic with GAE; see agent.trainer.ALGORITHMS.
+
+Why seed 000's GAE critic values exploded to thousands, and what prevents it here. A critic
+regressed on bootstrapped targets diverges when its targets feed back on themselves faster than
+they shrink: (1) a target that is not detached moves with every step on it (the seed's "moving
+target"); (2) a GAE sum that runs on across episode boundaries, or bootstraps from the next
+episode's reset observation, mixes unrelated returns into each target; (3) treating the time
+limit as termination with a -500 penalty makes the same state worth 0 or -500 by the clock;
+(4) unbounded rewards (the seed's +800 + 100 * fuel landing, -500 timeouts) make the squared
+error's gradient huge, so a few steps overshoot and every later target inherits the overshoot.
+Here: targets and advantages are computed under ``no_grad`` from stored values; GAE is cut at
+every episode end and bootstraps only truncated episodes, from their real final observation
+(agent.onpolicy); the drone's reward is bounded (sim.drone); the gradient norm is clipped and
+the advantages normalised.
 """
 
 from __future__ import annotations

@@ -83,6 +83,7 @@ class AgentSim:
     algos: tuple[str, ...] = ("a2c", "ppo")
     settings: dict[str, dict[str, Any]] = field(default_factory=dict)
     variants: tuple[str, ...] = ()  # empty: make_envs checks the variant itself
+    steps: dict[str, int] = field(default_factory=dict)  # training budget per algo
 
 
 def _c172_envs(variant: str, num_envs: int) -> gym.vector.VectorEnv:
@@ -116,6 +117,9 @@ DRONE_SETTINGS: dict[str, dict[str, Any]] = {
     "reinforce": {**_DRONE_COMMON, "num_envs": 64, "learning_rate": 1e-3},
 }
 
+# Each drone algorithm's training budget (`make drone-policies`, bench/drone.py).
+DRONE_STEPS = {"reinforce": 20_000_000, "ac": 10_000_000, "gae": 10_000_000, "ppo": 3_000_000}
+
 AGENT_SIMS: dict[str, AgentSim] = {
     "c172": AgentSim(
         name="c172",
@@ -132,6 +136,7 @@ AGENT_SIMS: dict[str, AgentSim] = {
         algos=("reinforce", "ac", "gae", "ppo"),
         settings=DRONE_SETTINGS,
         variants=tuple(DRONE_VARIANTS),
+        steps=DRONE_STEPS,
     ),
 }
 

@@ -67,7 +67,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="train on bridged instances over the bus (RemoteVectorEnv) instead of in-process",
     )
     parser.add_argument(
-        "--steps", type=int, default=1_000_000, help="total environment steps (default 1e6)"
+        "--steps",
+        type=int,
+        default=None,
+        help="total environment steps (default 1e6; drone: per algorithm, agent.sims.DRONE_STEPS)",
     )
     parser.add_argument(
         "--num-envs", type=int, default=None, help="parallel envs (default 16; drone 64-256)"
@@ -123,8 +126,10 @@ def parse_overrides(pairs: list[str]) -> dict[str, Any]:
 
 
 def build(args: argparse.Namespace, stack: contextlib.ExitStack) -> tuple[Trainer, Any]:
-    """The trainer (new or resumed) and the open bus session."""
+    """The trainer (new or resumed) and the open bus session; sets ``args.steps`` if unset."""
     agent_sim, variant = parse_agent_sim(args.sim)
+    if args.steps is None:
+        args.steps = agent_sim.steps.get(args.algo, 1_000_000)
     session = open_bus_session(args)
     stack.callback(session.close)
     checkpoint = args.run_dir / CHECKPOINT_NAME
@@ -169,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
     if args.resume and args.run_dir is None:
         console.print("[red]error:[/red] --resume needs --run-dir")
         return 2
-    if args.steps < 1 or args.checkpoint_every < 1:
+    if (args.steps is not None and args.steps < 1) or args.checkpoint_every < 1:
         console.print("[red]error:[/red] --steps and --checkpoint-every must be >= 1")
         return 2
     args.run_dir = args.run_dir or Path("runs") / time.strftime(f"train-{args.algo}-%Y%m%d-%H%M%S")

@@ -41,7 +41,7 @@ CHECKPOINT_FORMAT = "skybridge-checkpoint/1"
 ALGORITHMS: dict[str, tuple[type[OnPolicyConfig], dict[str, Any]]] = {
     "a2c": (A2CConfig, {}),
     "ppo": (PPOConfig, {}),
-    "reinforce": (A2CConfig, {"gae_lambda": 1.0, "complete_episodes": True, "n_steps": 256}),
+    "reinforce": (A2CConfig, {"gae_lambda": 1.0, "complete_episodes": True, "n_steps": 512}),
     "ac": (A2CConfig, {"gae_lambda": 0.0, "n_steps": 1}),
     "gae": (A2CConfig, {"gae_lambda": 0.95}),
 }

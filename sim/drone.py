@@ -70,6 +70,8 @@ FIXED_PLATFORM = (400.0, 500.0)
 MAX_STEPS = 500
 
 LANDING_REWARD, FAILURE_REWARD, STEP_COST = 10.0, -10.0, 0.05
+# The potential's scales: px of distance, px/frame of speed, deg of tilt per unit.
+DISTANCE_SCALE, SPEED_SCALE, ANGLE_SCALE = 100.0, 5.0, 45.0
 
 OBSERVATION_NAMES = (
     "x",
@@ -242,7 +244,7 @@ class DroneBatch:
     def _potential(self, bx: Any, by: Any, speed: Any) -> Any:
         dx, dy = bx - self.px, by - self.py
         distance = np.sqrt(dx * dx + dy * dy)
-        return -(distance / 100.0 + speed / 5.0 + abs(self.angle) / 45.0)
+        return -(distance / DISTANCE_SCALE + speed / SPEED_SCALE + abs(self.angle) / ANGLE_SCALE)
 
     def observations(self) -> np.ndarray:
         """The seed's 15 values per drone, float32: ``(n, 15)``, or ``(15,)`` if scalar."""
