@@ -112,13 +112,13 @@ DRONE_SETTINGS: dict[str, dict[str, Any]] = {
         "epochs": 4,
         "learning_rate": 1e-3,
     },
-    "gae": {**_DRONE_COMMON, "num_envs": 256, "n_steps": 16, "learning_rate": 1e-3},
+    "gae": {**_DRONE_COMMON, "num_envs": 256, "n_steps": 32, "learning_rate": 1e-3},
     "ac": {**_DRONE_COMMON, "num_envs": 256, "learning_rate": 1e-3},
-    "reinforce": {**_DRONE_COMMON, "num_envs": 64, "learning_rate": 1e-3},
+    "reinforce": {**_DRONE_COMMON, "num_envs": 32, "learning_rate": 1e-3},
 }
 
 # Each drone algorithm's training budget (`make drone-policies`, bench/drone.py).
-DRONE_STEPS = {"reinforce": 20_000_000, "ac": 10_000_000, "gae": 10_000_000, "ppo": 3_000_000}
+DRONE_STEPS = {"reinforce": 8_000_000, "ac": 5_000_000, "gae": 8_000_000, "ppo": 3_000_000}
 
 AGENT_SIMS: dict[str, AgentSim] = {
     "c172": AgentSim(

@@ -4,7 +4,7 @@ Every algorithm is the A2C or the PPO update rule with its own defaults (:data:`
 ``reinforce`` is REINFORCE with a learned baseline (A2C's single gradient step on complete
 episodes' Monte-Carlo returns, ``gae_lambda = 1``); ``ac`` the one-step actor-critic (the TD
 error as advantage: ``gae_lambda = 0``, one step per update); ``gae`` actor-critic with
-GAE(0.95); ``a2c`` and ``ppo`` as documented in their modules.
+GAE(0.98); ``a2c`` and ``ppo`` as documented in their modules.
 
 :class:`Trainer` owns the networks, the observation normaliser, the update rule and the
 counters; :meth:`Trainer.train` alternates rollouts and updates until a step budget is spent
@@ -43,7 +43,7 @@ ALGORITHMS: dict[str, tuple[type[OnPolicyConfig], dict[str, Any]]] = {
     "ppo": (PPOConfig, {}),
     "reinforce": (A2CConfig, {"gae_lambda": 1.0, "complete_episodes": True, "n_steps": 512}),
     "ac": (A2CConfig, {"gae_lambda": 0.0, "n_steps": 1}),
-    "gae": (A2CConfig, {"gae_lambda": 0.95}),
+    "gae": (A2CConfig, {"gae_lambda": 0.98}),
 }
 
 
