@@ -18,7 +18,7 @@ from agent.evaluation import (
     render_table,
 )
 from agent.landing import episode_frames, evaluate_landing
-from agent.policy import load_policy
+from agent.policy import BernoulliPolicy, load_policy
 from sim.animation import save_gif
 
 DRONE_POLICY = Path("agent/policies/drone-ppo.pt")
@@ -109,12 +109,16 @@ def run_drone(args: argparse.Namespace, console: Console, errors: Console) -> in
     if episodes < 1:
         errors.print("[red]error:[/red] --episodes must be >= 1")
         return 2
+    path = args.policy or DRONE_POLICY
     try:
-        policy = load_policy(args.policy or DRONE_POLICY)
-        report = evaluate_landing(policy, episodes, args.first_seed)
-    except ValueError as exc:  # not a drone policy file, or one whose actions are not bits
+        policy = load_policy(path)
+    except ValueError as exc:
         errors.print(f"[red]error:[/red] {exc}")
         return 2
+    if not isinstance(policy, BernoulliPolicy) or policy.normalizer.mean.shape != (15,):
+        errors.print(f"[red]error:[/red] {path}: not a drone policy (thruster bits from 15 inputs)")
+        return 2
+    report = evaluate_landing(policy, episodes, args.first_seed)
     result = {"policy": policy.name, **report.to_json()}
     if args.gif is not None:
         frames, ending = episode_frames(policy, args.first_seed)

@@ -95,7 +95,7 @@ def _drone_envs(variant: str, num_envs: int) -> gym.vector.VectorEnv:
 
 
 # The drone learns from the numpy batch: many drones a step, small Bernoulli networks. The
-# TD(0) actor-critic updates on every step of 64 drones (seed 000's per-step updates, batched).
+# TD(0) actor-critic updates on every step of 256 drones (seed 000's per-step updates, batched).
 _DRONE_NETWORK = {"distribution": "bernoulli", "hidden": [64, 64]}
 _DRONE_COMMON = {
     "network": _DRONE_NETWORK,

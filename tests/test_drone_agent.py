@@ -78,21 +78,18 @@ def test_every_shipped_drone_policy_is_a_small_bernoulli_policy_file():
         )
 
 
-@pytest.mark.parametrize("algo", ["reinforce", "ac", "gae", "ppo"])
-def test_train_and_eval_on_the_command_line(tmp_path, algo):
-    run = tmp_path / algo
-    steps = "2048" if algo != "reinforce" else "40000"
+def test_train_and_eval_on_the_command_line(tmp_path):
+    # (make drone-policies, below, trains the other three through the same command.)
+    run = tmp_path / "ppo"
     result = subprocess.run(
         skybridge(
-            "agent", "train", "--sim", "drone", "--algo", algo, "--steps", steps, "--quiet",
+            "agent", "train", "--sim", "drone", "--algo", "ppo", "--steps", "4096", "--quiet",
             "--num-envs", "32", "--run-dir", str(run),
         ),
         capture_output=True, text=True, timeout=120, cwd=ROOT,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
-    assert load_policy(run / "policy.pt").metadata["algo"] == algo
-    if algo != "ppo":
-        return
+    assert load_policy(run / "policy.pt").metadata["global_step"] == 4096
     gif = tmp_path / "episode.gif"
     result = subprocess.run(
         skybridge(
@@ -115,7 +112,7 @@ def test_train_and_eval_on_the_command_line(tmp_path, algo):
         (["train", "--sim", "drone", "--algo", "a2c"], "drone learns with"),
         (["train", "--sim", "c172", "--algo", "gae"], "c172 learns with"),
         (["train", "--sim", "drone:upside-down"], "unknown drone variant"),
-        (["eval", "--sim", "drone", "--policy", "agent/policies/c172.pt"], "thruster bits"),
+        (["eval", "--sim", "drone", "--policy", "agent/policies/c172.pt"], "not a drone policy"),
         (["eval", "--sim", "drone", "--episodes", "0"], "--episodes"),
     ],
 )
