@@ -90,11 +90,7 @@ def run(args: argparse.Namespace) -> int:
     )
     report = suite.to_json()
     report["acceptance"] = acceptance(suite, policy.name)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(report, indent=1))
-    if args.json:
-        print(json.dumps(report))
+    if emit_json(args, report):
         return 0
     console.print(render_table(suite))
     failed = [name for name, ok in report["acceptance"].items() if not ok]
@@ -102,6 +98,16 @@ def run(args: argparse.Namespace) -> int:
         "acceptance: all met" if not failed else f"acceptance: not met: {', '.join(failed)}"
     )
     return 0
+
+
+def emit_json(args: argparse.Namespace, report: dict) -> bool:
+    """Write ``report`` to ``--out`` if given; print it with ``--json`` (then True)."""
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(report, indent=1))
+    if args.json:
+        print(json.dumps(report))
+    return args.json
 
 
 def run_drone(args: argparse.Namespace, console: Console, errors: Console) -> int:
@@ -123,11 +129,7 @@ def run_drone(args: argparse.Namespace, console: Console, errors: Console) -> in
     if args.gif is not None:
         frames, ending = episode_frames(policy, args.first_seed)
         result["gif"] = {"path": str(save_gif(frames, args.gif, fps=30)), "ending": ending}
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=1))
-    if args.json:
-        print(json.dumps(result))
+    if emit_json(args, result):
         return 0
     console.print(
         f"{policy.name}: landed {report.landed_pct:.1f}% of {episodes} episodes "

@@ -13,20 +13,23 @@ import matplotlib.pyplot as plt
 
 
 def plot_training(history: Sequence[dict[str, Any]], path: str | Path, title: str) -> Path:
-    """Return, time in band and the losses against environment steps."""
+    """Return, time in band (or, for envs that report ``is_success``, the success rate) and the
+    losses against environment steps."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     steps = [record["global_step"] for record in history]
 
     def series(key: str) -> tuple[list[int], list[float]]:
-        pairs = [(s, r[key]) for s, r in zip(steps, history, strict=True) if r[key] is not None]
+        pairs = [(s, r[key]) for s, r in zip(steps, history, strict=True) if r.get(key) is not None]
         return [s for s, _ in pairs], [v for _, v in pairs]
 
     figure, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     axes[0].plot(*series("mean_return"), ".", markersize=3)
     axes[0].set_ylabel("episode return")
-    axes[1].plot(*series("in_band_pct"), ".", markersize=3, color="tab:green")
-    axes[1].set_ylabel("time in band %")
+    success = any(r.get("success_pct") is not None for r in history)
+    key, label = ("success_pct", "success %") if success else ("in_band_pct", "time in band %")
+    axes[1].plot(*series(key), ".", markersize=3, color="tab:green")
+    axes[1].set_ylabel(label)
     axes[1].set_ylim(-2, 102)
     for name in sorted(history[0]["losses"]) if history else ():
         axes[2].plot(steps, [r["losses"][name] for r in history], label=name, linewidth=0.8)

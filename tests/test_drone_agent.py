@@ -64,7 +64,8 @@ def test_a_bernoulli_policy_file_acts_with_thruster_bits(tmp_path):
 
 
 def test_the_shipped_ppo_policy_lands_at_least_90_percent_of_100_seeds():
-    report = evaluate_landing(load_policy(SHIPPED["ppo"]), episodes=100, first_seed=0)
+    # Seeds 10000.. : no training run resets a drone with them (training seeds its 256 from 0).
+    report = evaluate_landing(load_policy(SHIPPED["ppo"]), episodes=100, first_seed=10_000)
     assert report.landed_pct >= 90.0
 
 
