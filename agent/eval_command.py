@@ -21,7 +21,7 @@ from agent.landing import episode_frames, evaluate_landing
 from agent.policy import BernoulliPolicy, load_policy
 from sim.animation import save_gif
 
-DRONE_POLICY = Path("agent/policies/drone-ppo.pt")
+DRONE_POLICY = Path(__file__).parent / "policies" / "drone-ppo.pt"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -41,13 +41,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--policy",
         type=Path,
         default=None,
-        help=f"a policy file (policy.pt); required for the c172, drone default {DRONE_POLICY}",
+        help="a policy file (policy.pt); required for the c172, drone default "
+        "agent/policies/drone-ppo.pt",
     )
     parser.add_argument(
         "--episodes", type=int, default=None, help="per scenario (default 100; drone 1000)"
     )
     parser.add_argument(
-        "--gif", type=Path, default=None, metavar="PATH", help="drone: an animated GIF of episode 0"
+        "--gif",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="drone: an animated GIF of the first episode (seed FIRST_SEED)",
     )
     parser.add_argument(
         "--scenarios",
