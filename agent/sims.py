@@ -95,7 +95,9 @@ def _drone_envs(variant: str, num_envs: int) -> gym.vector.VectorEnv:
 
 
 # The drone learns from the numpy batch: many drones a step, small Bernoulli networks. The
-# TD(0) actor-critic updates on every step of 256 drones (seed 000's per-step updates, batched).
+# TD(0) actor-critic updates on every step of 64 drones (seed 000's per-step updates, batched):
+# it needs many small updates, as the critic's one-step targets carry a landing back one step
+# per update (with 256 drones a step it settles on hovering within the same budget).
 _DRONE_NETWORK = {"distribution": "bernoulli", "hidden": [64, 64]}
 _DRONE_COMMON = {
     "network": _DRONE_NETWORK,
@@ -113,12 +115,12 @@ DRONE_SETTINGS: dict[str, dict[str, Any]] = {
         "learning_rate": 1e-3,
     },
     "gae": {**_DRONE_COMMON, "num_envs": 256, "n_steps": 32, "learning_rate": 1e-3},
-    "ac": {**_DRONE_COMMON, "num_envs": 256, "learning_rate": 1e-3},
+    "ac": {**_DRONE_COMMON, "num_envs": 64, "learning_rate": 1e-3},
     "reinforce": {**_DRONE_COMMON, "num_envs": 32, "learning_rate": 1e-3},
 }
 
 # Each drone algorithm's training budget (`make drone-policies`, bench/drone.py).
-DRONE_STEPS = {"reinforce": 8_000_000, "ac": 5_000_000, "gae": 8_000_000, "ppo": 3_000_000}
+DRONE_STEPS = {"reinforce": 8_000_000, "ac": 4_000_000, "gae": 8_000_000, "ppo": 3_000_000}
 
 AGENT_SIMS: dict[str, AgentSim] = {
     "c172": AgentSim(
