@@ -14,6 +14,9 @@ import pytest
 import torch
 
 from agent.landing import evaluate_landing
+from agent.networks import ActorCritic
+from agent.normalization import RunningNormalizer
+from agent.onpolicy import RolloutCollector
 from agent.policy import BERNOULLI_POLICY_FORMAT, POLICY_LOADERS, load_file, load_policy
 from agent.sims import AGENT_SIMS
 from agent.trainer import Trainer, make_config
@@ -169,3 +172,24 @@ def test_drones_hosted_on_the_bus_step_as_the_local_batch_and_train(router_endpo
         trainer.train(256)
         assert trainer.global_step == 256
         assert trainer.history[-1]["losses"]["entropy"] > 0
+
+
+def test_reinforce_trains_only_on_episodes_that_end_inside_the_rollout():
+    def collect(complete: bool):
+        torch.manual_seed(0)
+        config = drone_config("reinforce", num_envs=3, n_steps=40, complete_episodes=complete)
+        envs = DroneVectorEnv(3, max_steps=15)
+        model = ActorCritic(15, 3, config.network)
+        collector = RolloutCollector(envs, model, RunningNormalizer((15,)), config, seed=0)
+        return collector.collect()[0]
+
+    everything, complete = collect(False), collect(True)
+    assert (complete.valid <= everything.valid).all()
+    dropped = everything.valid & ~complete.valid
+    for i in range(3):
+        steps = np.flatnonzero(dropped[:, i].numpy())
+        assert steps.size > 0  # the last episode is still running at step 40
+        assert (~complete.valid[steps[0] :, i]).all()  # a suffix: everything after the last end
+    kept = complete.valid
+    # Monte-Carlo returns (lambda = 1) of finished episodes do not depend on the rollout's end.
+    torch.testing.assert_close(complete.advantages[kept], everything.advantages[kept])
