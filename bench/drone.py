@@ -93,7 +93,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/bench-drone"))
     args = parser.parse_args()
     torch.set_num_threads(1)
-    console = Console()
+    console = Console(width=120)
     results = []
     for algo in args.algos:
         console.print(f"training {algo} ...")

@@ -47,3 +47,22 @@ def test_bridge_throughput_bench_runs_local_and_bridged():
     )
     assert "one bridge process" in out
     assert "two bridge processes" in out
+
+
+def test_drone_bench_trains_evaluates_and_times_the_env(tmp_path):
+    out = bench(
+        "drone.py",
+        "--algos",
+        "ppo",
+        "--steps-scale",
+        "0.005",
+        "--episodes",
+        "20",
+        "--seconds",
+        "0.2",
+        "--out",
+        str(tmp_path),
+    )
+    assert "landing success, 20 seeded episodes" in out
+    assert "single, gymnasium.make" in out
+    assert (tmp_path / "bench.json").is_file()
