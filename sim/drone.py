@@ -27,7 +27,7 @@ The action is three independent thruster bits, ``MultiBinary(3)``: (main, left, 
 The reward is a function of the transition, r(s, s') (seed 000's fix #3: reward progress, not
 proximity, so hovering near the platform earns nothing)::
 
-    r = phi(s') - phi(s) - 0.01 + (+10 landed | -10 crashed, out of fuel or out of bounds)
+    r = phi(s') - phi(s) - 0.05 + (+10 landed | -10 crashed, out of fuel or out of bounds)
     phi(s) = -(d / 100 + speed / 5 + |angle| / 45)
 
 with ``d`` the distance in px from the drone's bottom centre to the platform's centre. The
