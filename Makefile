@@ -38,13 +38,15 @@ policy: $(STAMP)
 
 # The shipped drone policies, one per algorithm, seed 0, on the random platform and spawn, each
 # for its budget in agent.sims.DRONE_STEPS unless DRONE_STEPS is set (deterministic: the same
-# command writes the same files).
+# command writes the same files). The actor-critic updates every 64 steps: checkpoints every
+# 1000 updates, not the default 50, or writing them takes longer than the training.
 DRONE_POLICY_DIR ?= agent/policies
 DRONE_RUNS ?= runs/policy-drone
 DRONE_STEPS ?=
 drone-policies: $(STAMP)
 	$(foreach algo,reinforce ac gae ppo,$(BIN)/skybridge agent train --sim drone --algo $(algo) \
-		--seed 0 --quiet $(if $(DRONE_STEPS),--steps $(DRONE_STEPS)) --run-dir $(DRONE_RUNS)/$(algo) \
+		--seed 0 --quiet $(if $(DRONE_STEPS),--steps $(DRONE_STEPS)) --checkpoint-every 1000 \
+		--run-dir $(DRONE_RUNS)/$(algo) \
 		--export $(DRONE_POLICY_DIR)/drone-$(algo).pt &&) true
 
 # The CPU build of PyTorch goes in first, pinned: an unpinned torch would pull a CUDA build.

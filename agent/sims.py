@@ -120,7 +120,7 @@ DRONE_SETTINGS: dict[str, dict[str, Any]] = {
 }
 
 # Each drone algorithm's training budget (`make drone-policies`, bench/drone.py).
-DRONE_STEPS = {"reinforce": 8_000_000, "ac": 4_000_000, "gae": 8_000_000, "ppo": 3_000_000}
+DRONE_STEPS = {"reinforce": 8_000_000, "ac": 7_000_000, "gae": 8_000_000, "ppo": 3_000_000}
 
 AGENT_SIMS: dict[str, AgentSim] = {
     "c172": AgentSim(
