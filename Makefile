@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint format bench policy swarm-policies clean
+.PHONY: demo test lint format bench policy swarm-policies drone-policies clean
 
 demo: $(STAMP)
 	$(BIN)/skybridge demo
@@ -50,6 +50,19 @@ swarm-policies: $(STAMP)
 			--steps $(SWARM_STEPS) --run-dir $(SWARM_RUN)-$$exp \
 			--export $(SWARM_OUT)/swarm-$$exp.pt || exit 1; \
 	done
+
+# The shipped drone policies, one per algorithm, seed 0, on the random platform and spawn, each
+# for its budget in agent.sims.DRONE_STEPS unless DRONE_STEPS is set (deterministic: the same
+# command writes the same files). The actor-critic updates every 64 steps: checkpoints every
+# 1000 updates, not the default 50, or writing them takes longer than the training.
+DRONE_POLICY_DIR ?= agent/policies
+DRONE_RUNS ?= runs/policy-drone
+DRONE_STEPS ?=
+drone-policies: $(STAMP)
+	$(foreach algo,reinforce ac gae ppo,$(BIN)/skybridge agent train --sim drone --algo $(algo) \
+		--seed 0 --quiet $(if $(DRONE_STEPS),--steps $(DRONE_STEPS)) --checkpoint-every 1000 \
+		--run-dir $(DRONE_RUNS)/$(algo) \
+		--export $(DRONE_POLICY_DIR)/drone-$(algo).pt &&) true
 
 # The CPU build of PyTorch goes in first, pinned: an unpinned torch would pull a CUDA build.
 $(STAMP): pyproject.toml

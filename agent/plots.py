@@ -13,24 +13,26 @@ import matplotlib.pyplot as plt
 
 
 def plot_training(history: Sequence[dict[str, Any]], path: str | Path, title: str) -> Path:
-    """Return, time in band (where the records have it) and the losses against environment
-    steps."""
+    """Return, time in band (or, for envs that report ``is_success``, the success rate; neither
+    where the records have none) and the losses against environment steps."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     steps = [record["global_step"] for record in history]
 
     def series(key: str) -> tuple[list[int], list[float]]:
-        pairs = [(s, r[key]) for s, r in zip(steps, history, strict=True) if r[key] is not None]
+        pairs = [(s, r[key]) for s, r in zip(steps, history, strict=True) if r.get(key) is not None]
         return [s for s, _ in pairs], [v for _, v in pairs]
 
-    # Time in band is the C172's figure; other sims' records carry None.
-    in_band = any(record["in_band_pct"] is not None for record in history)
-    figure, axes = plt.subplots(2 + in_band, 1, figsize=(9, 5.5 + 2.5 * in_band), sharex=True)
+    # Time in band is the C172's figure, success % the drone's; the swarm's records have neither.
+    success = any(r.get("success_pct") is not None for r in history)
+    key, label = ("success_pct", "success %") if success else ("in_band_pct", "time in band %")
+    rate = any(r.get(key) is not None for r in history)
+    figure, axes = plt.subplots(2 + rate, 1, figsize=(9, 5.5 + 2.5 * rate), sharex=True)
     axes[0].plot(*series("mean_return"), ".", markersize=3)
     axes[0].set_ylabel("episode return")
-    if in_band:
-        axes[1].plot(*series("in_band_pct"), ".", markersize=3, color="tab:green")
-        axes[1].set_ylabel("time in band %")
+    if rate:
+        axes[1].plot(*series(key), ".", markersize=3, color="tab:green")
+        axes[1].set_ylabel(label)
         axes[1].set_ylim(-2, 102)
     # The last record names every loss (MADDPG's first records, before it learns, have none).
     for name in sorted(history[-1]["losses"]) if history else ():

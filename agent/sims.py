@@ -5,7 +5,7 @@ bounded. A new sim adds one :class:`AgentSim` here."""
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -14,6 +14,7 @@ import numpy as np
 import sim
 from agent.governor import GovernorConfig
 from agent.onpolicy import Shaping, info_flags
+from sim.drone import VARIANTS as DRONE_VARIANTS
 
 # How a C172 policy sees the 11 observations (see agent.normalization). Altitude errors beyond
 # +-300 ft and heading errors beyond +-45 deg look like the seed task's largest initial offsets,
@@ -91,7 +92,9 @@ C172_PROGRESS_CAP = 0.02
 
 @dataclass(frozen=True)
 class AgentSim:
-    """How to train a policy for one sim."""
+    """How to train a policy for one sim: which algorithms (agent.trainer.ALGORITHMS) learn
+    it, with which of their settings changed for it (``settings[algo]``, under any
+    ``--set``)."""
 
     name: str
     train_variant: str
@@ -101,11 +104,47 @@ class AgentSim:
     shaping: Shaping | None = None
     # Policies fly behind this governor, in training and after (saved with the policy).
     governor: GovernorConfig | None = None
+    algos: tuple[str, ...] = ("a2c", "ppo")
+    settings: dict[str, dict[str, Any]] = field(default_factory=dict)
+    variants: tuple[str, ...] = ()  # empty: make_envs checks the variant itself
+    steps: dict[str, int] = field(default_factory=dict)  # training budget per algo
 
 
 def _c172_envs(variant: str, num_envs: int) -> gym.vector.VectorEnv:
     return gym.make_vec(sim.C172_ENV_ID, num_envs, vectorization_mode="sync", task=variant)
 
+
+def _drone_envs(variant: str, num_envs: int) -> gym.vector.VectorEnv:
+    return gym.make_vec(sim.DRONE_ENV_ID, num_envs, **DRONE_VARIANTS[variant])
+
+
+# The drone learns from the numpy batch: many drones a step, small Bernoulli networks. The
+# TD(0) actor-critic updates on every step of 64 drones (seed 000's per-step updates, batched):
+# it needs many small updates, as the critic's one-step targets carry a landing back one step
+# per update (with 256 drones a step it settles on hovering within the same budget).
+_DRONE_NETWORK = {"distribution": "bernoulli", "hidden": [64, 64]}
+_DRONE_COMMON = {
+    "network": _DRONE_NETWORK,
+    "temporal_smoothness": 0.0,
+    "spatial_smoothness": 0.0,
+    "ent_coef": 0.01,
+}
+DRONE_SETTINGS: dict[str, dict[str, Any]] = {
+    "ppo": {
+        **_DRONE_COMMON,
+        "num_envs": 256,
+        "n_steps": 64,
+        "minibatch_size": 4096,
+        "epochs": 4,
+        "learning_rate": 1e-3,
+    },
+    "gae": {**_DRONE_COMMON, "num_envs": 256, "n_steps": 32, "learning_rate": 1e-3},
+    "ac": {**_DRONE_COMMON, "num_envs": 64, "learning_rate": 1e-3},
+    "reinforce": {**_DRONE_COMMON, "num_envs": 32, "learning_rate": 1e-3},
+}
+
+# Each drone algorithm's training budget (`make drone-policies`, bench/drone.py).
+DRONE_STEPS = {"reinforce": 8_000_000, "ac": 7_000_000, "gae": 8_000_000, "ppo": 3_000_000}
 
 AGENT_SIMS: dict[str, AgentSim] = {
     "c172": AgentSim(
@@ -117,6 +156,15 @@ AGENT_SIMS: dict[str, AgentSim] = {
         shaping=c172_shaping,
         governor=GovernorConfig(),
     ),
+    "drone": AgentSim(
+        name="drone",
+        train_variant="random",
+        make_envs=_drone_envs,
+        algos=("reinforce", "ac", "gae", "ppo"),
+        settings=DRONE_SETTINGS,
+        variants=tuple(DRONE_VARIANTS),
+        steps=DRONE_STEPS,
+    ),
 }
 
 
@@ -126,4 +174,8 @@ def parse_agent_sim(text: str) -> tuple[AgentSim, str]:
     if name not in AGENT_SIMS:
         raise ValueError(f"unknown sim {name!r}; agents learn {sorted(AGENT_SIMS)}")
     agent_sim = AGENT_SIMS[name]
+    if variant and agent_sim.variants and variant not in agent_sim.variants:
+        raise ValueError(
+            f"unknown {name} variant {variant!r}; expected one of {list(agent_sim.variants)}"
+        )
     return agent_sim, variant or agent_sim.train_variant

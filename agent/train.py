@@ -1,5 +1,8 @@
-"""``skybridge agent train``: train A2C or PPO, in-process or over the bus, or MADDPG on the
-swarm sim's batched worlds (``--sim swarm:exp9 --algo maddpg``).
+"""``skybridge agent train``: train an on-policy agent, in-process or over the bus, or MADDPG
+on the swarm sim's batched worlds.
+
+The C172 learns with a2c or ppo, the drone with reinforce, ac, gae or ppo (agent.trainer), the
+swarm (``--sim swarm:exp1`` ... ``swarm:exp10``) with maddpg (agent.maddpg).
 
 Writes into the run folder (default ``runs/train-<algo>-<time>``):
 
@@ -34,7 +37,7 @@ from agent import maddpg
 from agent.governor import GovernedVectorEnv
 from agent.plots import plot_training
 from agent.sims import parse_agent_sim
-from agent.trainer import Trainer, load_checkpoint, make_config
+from agent.trainer import ALGORITHMS, Trainer, load_checkpoint, make_config
 from bridge.cli import add_bus_arguments, open_bus_session, stop_on_signals
 from bridge.client import RemoteVectorEnv
 from bridge.protocol import AgentKeys, TrainingMetrics, encode
@@ -48,8 +51,8 @@ POLICY_NAME = "policy.pt"
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "train",
-        help="train A2C or PPO on a sim, in-process or over the bus (--remote), or MADDPG on "
-        "the swarm",
+        help="train an on-policy agent on a sim, in-process or over the bus (--remote), or "
+        "MADDPG on the swarm",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -58,10 +61,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="c172",
         metavar="NAME[:VARIANT]",
         help="sim and task variant to train on (default c172, on its 'hold-short' task; "
-        "swarm:exp1 ... swarm:exp10 with --algo maddpg)",
+        "drone: its 'random' spawn, or 'fixed-spawn'; swarm:exp1 ... swarm:exp10)",
     )
     parser.add_argument(
-        "--algo", choices=("a2c", "ppo", "maddpg"), default="ppo", help="default ppo"
+        "--algo",
+        choices=sorted({*ALGORITHMS, "maddpg"}),
+        default="ppo",
+        help="default ppo; c172: a2c or ppo; drone: reinforce, ac, gae or ppo; swarm: maddpg",
     )
     parser.add_argument(
         "--remote",
@@ -69,13 +75,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="train on bridged instances over the bus (RemoteVectorEnv) instead of in-process",
     )
     parser.add_argument(
-        "--steps", type=int, default=1_000_000, help="total environment steps (default 1e6)"
+        "--steps",
+        type=int,
+        default=None,
+        help="total environment steps (default 1e6; drone: per algorithm, agent.sims.DRONE_STEPS)",
     )
     parser.add_argument(
         "--num-envs",
         type=int,
         default=None,
-        help="parallel envs (default 16; maddpg: batched worlds, default 50)",
+        help="parallel envs (default 16; drone 64-256; maddpg: batched worlds, default 50)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of networks and envs")
     parser.add_argument(
@@ -149,13 +158,16 @@ def build_maddpg(args: argparse.Namespace) -> maddpg.MADDPG:
 def build(
     args: argparse.Namespace, stack: contextlib.ExitStack
 ) -> tuple[Trainer | maddpg.MADDPG, Any]:
-    """The trainer (new or resumed) and the open bus session."""
+    """The trainer (new or resumed) and the open bus session; sets ``args.steps`` if unset."""
     if args.algo == "maddpg":
+        args.steps = 1_000_000 if args.steps is None else args.steps
         trainer = build_maddpg(args)
         session = open_bus_session(args)
         stack.callback(session.close)
         return trainer, session
     agent_sim, variant = parse_agent_sim(args.sim)
+    if args.steps is None:
+        args.steps = agent_sim.steps.get(args.algo, 1_000_000)
     session = open_bus_session(args)
     stack.callback(session.close)
     checkpoint = args.run_dir / CHECKPOINT_NAME
@@ -165,7 +177,11 @@ def build(
         state = load_checkpoint(checkpoint)
         num_envs = state["config"]["num_envs"]
     else:
-        overrides = parse_overrides(args.set)
+        if args.algo not in agent_sim.algos:
+            raise ValueError(
+                f"{agent_sim.name} learns with {list(agent_sim.algos)}, not {args.algo}"
+            )
+        overrides = {**agent_sim.settings.get(args.algo, {}), **parse_overrides(args.set)}
         if args.num_envs is not None:
             overrides["num_envs"] = args.num_envs
         config = make_config(args.algo, **overrides)
@@ -198,7 +214,7 @@ def run(args: argparse.Namespace) -> int:
     if args.resume and args.run_dir is None:
         console.print("[red]error:[/red] --resume needs --run-dir")
         return 2
-    if args.steps < 1 or args.checkpoint_every < 1:
+    if (args.steps is not None and args.steps < 1) or args.checkpoint_every < 1:
         console.print("[red]error:[/red] --steps and --checkpoint-every must be >= 1")
         return 2
     args.run_dir = args.run_dir or Path("runs") / time.strftime(f"train-{args.algo}-%Y%m%d-%H%M%S")
@@ -266,6 +282,11 @@ def run(args: argparse.Namespace) -> int:
 def describe(record: dict[str, Any]) -> str:
     if record["mean_return"] is None:
         return f"{record['steps_per_s']:,.0f} steps/s"
+    if record.get("success_pct") is not None:
+        return (
+            f"return {record['mean_return']:.1f}  success {record['success_pct']:.0f}%  "
+            f"{record['steps_per_s']:,.0f} steps/s"
+        )
     if record["in_band_pct"] is None:
         return f"return {record['mean_return']:.1f}  {record['steps_per_s']:,.0f} steps/s"
     return (

@@ -55,3 +55,22 @@ def test_swarm_bench_trains_evaluates_and_measures_throughput(tmp_path):
     assert "exp1" in out
     assert "SwarmWorlds (numpy batch)" in out
     assert (tmp_path / "run-exp1" / "policy.pt").is_file()
+
+
+def test_drone_bench_trains_evaluates_and_times_the_env(tmp_path):
+    out = bench(
+        "drone.py",
+        "--algos",
+        "ppo",
+        "--steps-scale",
+        "0.005",
+        "--episodes",
+        "20",
+        "--seconds",
+        "0.2",
+        "--out",
+        str(tmp_path),
+    )
+    assert "landing success, 20 seeded episodes" in out
+    assert "single, gymnasium.make" in out
+    assert (tmp_path / "bench.json").is_file()
