@@ -321,6 +321,10 @@ class RemoteEnv(_RemoteInstance, gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         reply = self._call("reset", ResetRequest(seeds=[seed], options=options), ResetReply)
+        if isinstance(reply.observations[0], dict):
+            raise ValueError(
+                f"{self.bridge_info.sim} is a multi-agent sim: use RemoteParallelEnv, not RemoteEnv"
+            )
         return np.asarray(reply.observations[0], dtype=self.observation_space.dtype), reply.infos[0]
 
     def step(self, action: Any):

@@ -98,6 +98,8 @@ def test_one_step_agents_query_steps_every_instance_and_bad_steps_are_refused(sw
         stack.callback(env.close)
         with pytest.raises(BridgeRejected, match="use step_agents"):
             env.step(np.zeros(5))
+        with pytest.raises(ValueError, match="use RemoteParallelEnv"):
+            env.reset(seed=0)
 
 
 def test_a_real_time_swarm_bridge_is_refused_clearly(router_endpoint, capsys):
