@@ -25,11 +25,13 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from sim.c172 import OBSERVATION_INDEX
 from sim.tasks import RewardConfig
 
-ALTITUDE, PITCH, ROLL = 3, 4, 5
-PITCH_RATE, YAW_RATE = 1, 2
-ALTITUDE_ERROR, HEADING_ERROR = 9, 10
+ALTITUDE, PITCH, ROLL = (OBSERVATION_INDEX[name] for name in ("altitude", "pitch", "roll"))
+PITCH_RATE, YAW_RATE = OBSERVATION_INDEX["pitch_rate"], OBSERVATION_INDEX["yaw_rate"]
+ALTITUDE_ERROR = OBSERVATION_INDEX["altitude_error"]
+HEADING_ERROR = OBSERVATION_INDEX["heading_error"]
 
 
 @dataclass(frozen=True)

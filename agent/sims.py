@@ -14,6 +14,7 @@ import numpy as np
 import sim
 from agent.governor import GovernorConfig
 from agent.onpolicy import Shaping, info_flags
+from sim.c172 import OBSERVATION_INDEX
 from sim.drone import VARIANTS as DRONE_VARIANTS
 
 # How a C172 policy sees the 11 observations (see agent.normalization). Altitude errors beyond
@@ -70,7 +71,8 @@ def c172_slow_flight(obs: np.ndarray) -> np.ndarray:
     policy settles into slow flight (55 kt, 12 deg nose up): it holds altitude there, but has no
     energy left to climb and mushes towards a stall on the next climb command.
     """
-    ground_speed = np.hypot(obs[:, 6], obs[:, 7])
+    north, east = OBSERVATION_INDEX["velocity_north"], OBSERVATION_INDEX["velocity_east"]
+    ground_speed = np.hypot(obs[:, north], obs[:, east])
     deficit = (C172_MIN_GROUND_SPEED_FPS - ground_speed) / 30.0
     return C172_SLOW_PENALTY * np.clip(deficit, 0.0, 1.0)
 

@@ -23,9 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.c172 import OBSERVATION_FIELDS
-
-_IDX = {name: i for i, name in enumerate(OBSERVATION_FIELDS)}
+from sim.c172 import OBSERVATION_INDEX as _IDX
 
 
 @dataclass(frozen=True)

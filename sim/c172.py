@@ -76,6 +76,7 @@ OBSERVATION_FIELDS: tuple[str, ...] = (
     "altitude_error",
     "heading_error",
 )
+OBSERVATION_INDEX: dict[str, int] = {name: i for i, name in enumerate(OBSERVATION_FIELDS)}
 ACTION_FIELDS: tuple[str, ...] = ("aileron", "elevator", "rudder", "throttle")
 AIRCRAFT: tuple[str, ...] = ("c172p", "c172x")
 POSE_FIELDS: tuple[str, ...] = (
