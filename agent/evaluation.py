@@ -418,17 +418,15 @@ def _chunk_envs(chunk: _Chunk, count: int, stack: ExitStack) -> list[gym.Env]:
     bus sees every evaluation flight), whose resets then apply the scenario's overrides."""
     if chunk.router is None:
         envs = [chunk.scenario.make_env() for _ in range(count)]
-        for env in envs:
-            stack.callback(env.close)
-        return envs
-    session = open_session(connect=[chunk.router])
-    stack.callback(session.close)
-    name = re.sub(r"[^A-Za-z0-9_.-]", "_", f"eval-{chunk.scenario.name}-{chunk.policy}")
-    name = f"{name[:50]}-{chunk.seeds[0]}"
-    bridge = Bridge(session, SIMS["c172"], chunk.scenario.task, count, name, DEFAULT_PREFIX)
-    bridge.start()
-    stack.callback(bridge.close)
-    envs = [RemoteEnv("c172", name, i, session=session) for i in range(count)]
+    else:
+        session = open_session(connect=[chunk.router])
+        stack.callback(session.close)
+        name = re.sub(r"[^A-Za-z0-9_.-]", "_", f"eval-{chunk.scenario.name}-{chunk.policy}")
+        name = f"{name[:50]}-{chunk.seeds[0]}"
+        bridge = Bridge(session, SIMS["c172"], chunk.scenario.task, count, name, DEFAULT_PREFIX)
+        bridge.start()
+        stack.callback(bridge.close)
+        envs = [RemoteEnv("c172", name, i, session=session) for i in range(count)]
     for env in envs:
         stack.callback(env.close)
     return envs
