@@ -26,7 +26,7 @@ import gymnasium as gym
 import numpy as np
 
 from sim.c172 import OBSERVATION_INDEX
-from sim.tasks import RewardConfig
+from sim.tasks import RewardConfig, is_finite_number
 
 ALTITUDE, PITCH, ROLL = (OBSERVATION_INDEX[name] for name in ("altitude", "pitch", "roll"))
 PITCH_RATE, YAW_RATE = OBSERVATION_INDEX["pitch_rate"], OBSERVATION_INDEX["yaw_rate"]
@@ -50,10 +50,8 @@ class GovernorConfig:
     def __post_init__(self) -> None:
         for field in dataclasses.fields(self):
             value = getattr(self, field.name)
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                raise ValueError(f"GovernorConfig.{field.name} must be a number, got {value!r}")
-            if not np.isfinite(value) or value <= 0:
-                raise ValueError(f"GovernorConfig.{field.name} must be > 0, got {value!r}")
+            if not is_finite_number(value) or value <= 0:
+                raise ValueError(f"GovernorConfig.{field.name} must be a number > 0, got {value!r}")
 
 
 def _wrap(degrees: np.ndarray) -> np.ndarray:
