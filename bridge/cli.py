@@ -8,6 +8,7 @@ import signal
 import socket
 import threading
 from collections.abc import Callable
+from pathlib import Path
 
 import zenoh
 from rich.console import Console
@@ -18,8 +19,19 @@ from bridge.session import LOOPBACK_ANY_PORT, open_session
 from bridge.sims import SIMS, parse_sim
 
 
+def add_zenoh_config_argument(parser: argparse.ArgumentParser, overrides: str) -> None:
+    parser.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="Zenoh JSON5 config file (mode, endpoints, user / password, access control: "
+        f"see docs/security.md); {overrides} (default: no file)",
+    )
+
+
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
-    """The ``--connect`` / ``--listen`` / ``--prefix`` options every bus command shares."""
+    """The bus options every bus command shares: endpoints, mode, config file and prefix."""
     parser.add_argument(
         "--connect",
         action="append",
@@ -31,7 +43,18 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         "--listen",
         action="append",
         metavar="ENDPOINT",
-        help=f"Zenoh endpoint to listen on, repeatable (default {LOOPBACK_ANY_PORT})",
+        help=f"Zenoh endpoint to listen on, repeatable (default {LOOPBACK_ANY_PORT}; "
+        "a client listens on none)",
+    )
+    parser.add_argument(
+        "--mode",
+        choices=("peer", "client"),
+        default=None,
+        help="Zenoh mode (default peer; with --zenoh-config, the file's): a client talks "
+        "only through its router",
+    )
+    add_zenoh_config_argument(
+        parser, "--connect, --listen and --mode, when given, override what it says"
     )
     parser.add_argument(
         "--prefix", default=DEFAULT_PREFIX, help=f"key prefix (default {DEFAULT_PREFIX})"
@@ -39,11 +62,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def open_bus_session(args: argparse.Namespace) -> zenoh.Session:
-    """A peer session on the endpoints of :func:`add_bus_arguments`; ``ValueError`` if bad."""
-    return open_session(
-        connect=args.connect or [DEFAULT_ROUTER_ENDPOINT],
-        listen=args.listen or [LOOPBACK_ANY_PORT],
-    )
+    """A session on the settings of :func:`add_bus_arguments`; ``ValueError`` if bad."""
+    return open_session(args.mode, args.connect, args.listen, args.zenoh_config)
 
 
 def stop_on_signals(stop: threading.Event) -> Callable[[], None]:
@@ -77,24 +97,35 @@ def register_router(subparsers: argparse._SubParsersAction) -> None:
         "--listen",
         action="append",
         metavar="ENDPOINT",
-        help=f"endpoint to listen on, repeatable (default {DEFAULT_ROUTER_ENDPOINT}; "
-        "tcp/0.0.0.0:7447 to serve other hosts)",
+        help=f"endpoint to listen on, repeatable (default {DEFAULT_ROUTER_ENDPOINT}, or the "
+        "--zenoh-config file's; tcp/0.0.0.0:7447 to serve other hosts)",
     )
     parser.add_argument(
-        "--connect", action="append", default=[], metavar="ENDPOINT", help="other routers to join"
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="other routers to join, repeatable (default none, or the --zenoh-config file's)",
+    )
+    add_zenoh_config_argument(
+        parser, "--listen and --connect, when given, override what it says; the mode is router"
     )
     parser.set_defaults(handler=run_router)
 
 
 def run_router(args: argparse.Namespace) -> int:
+    """Without a config file the defaults are the ones above; with one, the file's endpoints
+    stand unless given here, and the mode is router whatever the file says."""
     console = Console(stderr=True)
-    listen = args.listen or [DEFAULT_ROUTER_ENDPOINT]
+    listen, connect = args.listen, args.connect
+    if args.zenoh_config is None:
+        listen, connect = listen or [DEFAULT_ROUTER_ENDPOINT], connect or []
     try:
-        session = open_session("router", connect=args.connect, listen=listen)
+        session = open_session("router", connect, listen, args.zenoh_config)
     except ValueError as exc:
         console.print(f"[red]error:[/red] {exc}")
         return 2
-    console.print(f"router {session.zid()} listening on {', '.join(listen)}; Ctrl-C stops it")
+    listening = ", ".join(listen) if listen else f"the endpoints of {args.zenoh_config}"
+    console.print(f"router {session.zid()} listening on {listening}; Ctrl-C stops it")
     try:
         wait_for_signal()
     finally:
