@@ -1,0 +1,319 @@
+"""The shipped secured bus (docker/zenoh/): user / password authentication and the router's ACL.
+
+A real ``skybridge router`` process runs the shipped router.json5 (its listen rewritten to a free
+loopback port), a real bridge serves on the bridge identity, and every other session is a real
+client on one of the shipped identity configs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import queue
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from bridge.protocol import (
+    AgentTarget,
+    BridgeInfo,
+    Control,
+    GetReply,
+    GetRequest,
+    Keys,
+    PauseRequest,
+    ResetRequest,
+    SetPoseRequest,
+    SetTargetRequest,
+    State,
+    StepRequest,
+    decode,
+    encode,
+)
+from bridge.server import Bridge
+from bridge.session import open_session, session_config
+from bridge.sims import SIMS
+from sim.cli import build_parser, main
+from tests.bus import free_endpoint, stop, wait_until
+
+ZENOH_CONFIGS = Path(__file__).resolve().parent.parent / "docker" / "zenoh"
+READ_ONLY = ("recorder", "monitor")
+DENIED_QUERY_TIMEOUT_S = 1.0
+
+
+@pytest.fixture(scope="module")
+def secured_router():
+    """``skybridge router`` on the shipped router.json5, listening on a free loopback port."""
+    endpoint = free_endpoint()
+    command = [sys.executable, "-m", "sim.cli", "router", "--listen", endpoint]
+    process = subprocess.Popen(
+        [*command, "--zenoh-config", str(ZENOH_CONFIGS / "router.json5")],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        # The shipped client configs wait up to 10 s for their router: no polling needed here.
+        yield endpoint
+    finally:
+        stop(process)
+    assert process.returncode == 0, process.stderr.read()
+
+
+@pytest.fixture(scope="module")
+def bus(secured_router):
+    """Open client sessions on the shipped identities; a bridge ``guarded`` on the bridge one."""
+    with contextlib.ExitStack() as stack:
+
+        def identity(name: str) -> zenoh.Session:
+            config = ZENOH_CONFIGS / f"{name}.json5"
+            session = open_session(connect=[secured_router], config_file=config)
+            stack.callback(session.close)
+            return session
+
+        bridge = Bridge(identity("bridge"), SIMS["c172"], "hold", 1, "guarded", "skybridge")
+        bridge.start()
+        stack.callback(bridge.close)
+        yield identity, bridge
+
+
+def query(session: zenoh.Session, key: str, request=None, timeout: float = 10.0) -> list:
+    """The replies to one query (none when the router dropped it)."""
+    payload = None if request is None else encode(request)
+    return list(session.get(key, payload=payload, timeout=timeout))
+
+
+def telemetry(session: zenoh.Session) -> dict:
+    (reply,) = query(session, Keys("c172", "guarded").instance_verb(0, "get"), GetRequest())
+    return decode(reply.ok.payload.to_bytes(), GetReply).values[0]
+
+
+def attempt_to_move(session: zenoh.Session) -> None:
+    """Every way the bus offers to change the aircraft's state, sent at once."""
+    keys = Keys("c172", "guarded")
+    session.put(keys.instance_verb(0, "ctrl"), encode(Control(action=[1.0, 1.0, 1.0, 1.0])))
+    session.put("skybridge/agent/pilot/target", encode(AgentTarget(heading_deg=90.0)))
+    attempts = [
+        (keys.verb("step"), StepRequest(actions=[[1.0, 1.0, 1.0, 1.0]])),
+        (keys.instance_verb(0, "step"), StepRequest(actions=[[1.0, 1.0, 1.0, 1.0]])),
+        (keys.verb("reset"), ResetRequest(seeds=[99])),
+        (keys.instance_verb(0, "reset"), ResetRequest(seeds=[99])),
+        (keys.instance_verb(0, "pause"), PauseRequest(paused=True)),
+        (keys.instance_verb(0, "set"), SetPoseRequest(altitude_ft=9000.0)),
+        (keys.instance_verb(0, "target"), SetTargetRequest(heading_deg=90.0)),
+        ("skybridge/**", StepRequest(actions=[[1.0, 1.0, 1.0, 1.0]])),  # a wildcard covers step
+    ]
+    pending = [
+        session.get(key, payload=encode(request), timeout=DENIED_QUERY_TIMEOUT_S)
+        for key, request in attempts
+    ]
+    replies = [reply for handler in pending for reply in handler]
+    assert replies == [], "the router let a state-changing query through"
+    session.put(keys.instance_verb(0, "ctrl"), encode(Control(action=[-1.0, -1.0, -1.0, -1.0])))
+
+
+def test_the_agent_identity_steps_resets_and_puts_controls(bus):
+    identity, bridge = bus
+    agent = identity("agent")
+    keys = Keys("c172", "guarded")
+    (info,) = query(agent, keys.verb("info"))
+    assert decode(info.ok.payload.to_bytes(), BridgeInfo).bridge == "guarded"
+    (reset,) = query(agent, keys.instance_verb(0, "reset"), ResetRequest(seeds=[4]))
+    assert reset.ok is not None
+    before = telemetry(agent)
+    (step,) = query(agent, keys.instance_verb(0, "step"), StepRequest(actions=[[0, 0, 0, 0.8]]))
+    assert step.ok is not None
+    assert telemetry(agent)["time_s"] > before["time_s"]
+    accepted = bridge.diagnostics().accepted_ctrl
+    agent.put(keys.instance_verb(0, "ctrl"), encode(Control(action=[0.0, 0.0, 0.0, 0.5])))
+    assert wait_until(lambda: bridge.diagnostics().accepted_ctrl == accepted + 1, timeout=5.0)
+
+
+def assert_unmoved(bridge: Bridge, agent: zenoh.Session, attacker: zenoh.Session) -> None:
+    """``attacker`` tries everything; the bridge's state and counters, and what the agent
+    identity hears on the ctrl and target keys, stay as they were."""
+    keys = Keys("c172", "guarded")
+    heard: queue.SimpleQueue[str] = queue.SimpleQueue()
+    listeners = [
+        agent.declare_subscriber(key, lambda s: heard.put(str(s.key_expr)))
+        for key in (keys.instance_verb("*", "ctrl"), "skybridge/agent/*/target")
+    ]
+    before, counts = telemetry(agent), bridge.diagnostics()
+    attempt_to_move(attacker)
+    time.sleep(0.3)  # time for any put that got through to arrive
+    after = bridge.diagnostics()
+    assert (after.served_queries, after.rejected_queries) == (
+        counts.served_queries,
+        counts.rejected_queries,
+    )
+    assert (after.accepted_ctrl, after.dropped_ctrl) == (counts.accepted_ctrl, counts.dropped_ctrl)
+    assert heard.empty(), heard.get()
+    assert telemetry(agent) == before
+    # Neither paused nor reset: the agent identity steps on from the same flight.
+    (step,) = query(agent, keys.instance_verb(0, "step"), StepRequest(actions=[[0, 0, 0, 0]]))
+    assert step.ok is not None
+    assert telemetry(agent)["time_s"] > before["time_s"]
+    for listener in listeners:
+        listener.undeclare()
+
+
+@pytest.mark.parametrize("name", READ_ONLY)
+def test_a_read_only_identity_reads_but_cannot_move_the_aircraft(bus, name):
+    identity, bridge = bus
+    agent, reader = identity("agent"), identity(name)
+    keys = Keys("c172", "guarded")
+    query(agent, keys.instance_verb(0, "reset"), ResetRequest(seeds=[7]))
+    states: queue.SimpleQueue[State] = queue.SimpleQueue()
+    subscriber = reader.declare_subscriber(
+        keys.instance_verb(0, "state"), lambda s: states.put(decode(s.payload.to_bytes(), State))
+    )
+    tokens = reader.liveliness().get(keys.instance("*"), timeout=5.0)
+    assert [str(reply.ok.key_expr) for reply in tokens] == [keys.instance(0)]
+    (info,) = query(reader, keys.verb("info"))
+    assert decode(info.ok.payload.to_bytes(), BridgeInfo).count == 1
+    assert telemetry(reader) == telemetry(agent)
+    # Once the reader's subscription is routed, an agent step reaches it.
+    assert wait_until(
+        lambda: (
+            query(agent, keys.instance_verb(0, "step"), StepRequest(actions=[[0, 0, 0, 0]]))
+            and not states.empty()
+        ),
+        timeout=5.0,
+        interval=0.2,
+    )
+    assert_unmoved(bridge, agent, reader)
+    subscriber.undeclare()
+
+
+def test_a_session_without_credentials_never_reaches_the_bridge(bus, secured_router):
+    identity, bridge = bus
+    with pytest.raises(ValueError, match="user / password"):
+        open_session("client", connect=[secured_router], listen=[])
+    # Today's default session, a peer without credentials, opens but is never let in.
+    with contextlib.closing(open_session(connect=[secured_router])) as anonymous:
+        assert not wait_until(lambda: list(anonymous.info.routers_zid()), timeout=1.0)
+        assert_unmoved(bridge, identity("agent"), anonymous)
+
+
+def wrong_password_config(tmp_path: Path) -> Path:
+    text = (ZENOH_CONFIGS / "agent.json5").read_text()
+    assert 'password: "dev-agent-password"' in text
+    path = tmp_path / "agent.json5"
+    assert "timeout_ms: 10000" in text  # a refused client retries until then: shorten it
+    text = text.replace("timeout_ms: 10000", "timeout_ms: 500")
+    path.write_text(text.replace("dev-agent-password", "not-the-password"))
+    return path
+
+
+def test_a_wrong_password_is_refused(secured_router, tmp_path):
+    with pytest.raises(ValueError, match="user / password"):
+        open_session(connect=[secured_router], config_file=wrong_password_config(tmp_path))
+    # The right password on the same file is let in: the refusal was the password.
+    right = (
+        wrong_password_config(tmp_path)
+        .read_text()
+        .replace("not-the-password", "dev-agent-password")
+    )
+    (tmp_path / "right.json5").write_text(right)
+    open_session(connect=[secured_router], config_file=tmp_path / "right.json5").close()
+
+
+def test_peers_with_a_dictionary_would_bypass_the_acl(secured_router):
+    """Why the identity configs are clients: a peer that also verifies credentials accepts a
+    direct link from any identity, and what comes over it never meets the router's ACL."""
+    listen = free_endpoint()
+    base = session_config("peer", [secured_router], [listen], ZENOH_CONFIGS / "agent.json5")
+    base.insert_json5(
+        "transport/auth/usrpwd/dictionary_file", f'"{ZENOH_CONFIGS / "credentials.txt"}"'
+    )
+    received: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+    with contextlib.ExitStack() as stack:
+        agent_peer = zenoh.open(base)
+        stack.callback(agent_peer.close)
+        agent_peer.declare_subscriber("skybridge/**", lambda s: received.put(s.payload.to_bytes()))
+        recorder_peer = open_session(
+            "peer", [listen], [], config_file=ZENOH_CONFIGS / "recorder.json5"
+        )
+        stack.callback(recorder_peer.close)
+        assert wait_until(lambda: list(recorder_peer.info.peers_zid()), timeout=5.0)
+        recorder_peer.put("skybridge/c172/guarded/0/ctrl", b"direct")
+        assert received.get(timeout=5.0) == b"direct"
+
+
+def subcommands(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()):
+    """Every leaf command of the ``skybridge`` parser, with its words."""
+    actions = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if not actions:
+        yield path, parser
+    for action in actions:
+        for name, child in action.choices.items():
+            yield from subcommands(child, (*path, name))
+
+
+def test_every_bus_command_takes_a_zenoh_config():
+    bus_commands = {
+        path: {option for action in parser._actions for option in action.option_strings}
+        for path, parser in subcommands(build_parser())
+        if any("--listen" in action.option_strings for action in parser._actions)
+    }
+    assert {("router",), ("bridge",), ("agent", "train"), ("agent", "fly")} <= set(bus_commands)
+    assert {("record",), ("replay",), ("mavlink",), ("xpc",)} <= set(bus_commands)
+    assert all("--zenoh-config" in options for options in bus_commands.values())
+
+
+def test_command_line_endpoints_and_mode_override_the_file():
+    def settings(config: zenoh.Config) -> tuple:
+        return tuple(
+            config.get_json(key) for key in ("mode", "connect/endpoints", "listen/endpoints")
+        )
+
+    agent = ZENOH_CONFIGS / "agent.json5"
+    assert settings(session_config(config_file=agent)) == (
+        '"client"',
+        '["tcp/router:7447"]',
+        "[]",
+    )
+    overridden = session_config("peer", ["tcp/127.0.0.1:7001"], ["tcp/127.0.0.1:0"], agent)
+    assert settings(overridden) == ('"peer"', '["tcp/127.0.0.1:7001"]', '["tcp/127.0.0.1:0"]')
+    assert overridden.get_json("transport/auth/usrpwd/user") == '"agent"'
+    # The router's dictionary is found next to its config, from any working directory.
+    router = session_config("router", config_file=ZENOH_CONFIGS / "router.json5")
+    dictionary = router.get_json("transport/auth/usrpwd/dictionary_file")
+    assert dictionary == f'"{ZENOH_CONFIGS / "credentials.txt"}"'
+
+
+def test_multicast_scouting_stays_off_whatever_the_file_says(tmp_path):
+    path = tmp_path / "scouting.json5"
+    path.write_text('{ mode: "peer", scouting: { multicast: { enabled: true } } }')
+    assert session_config(config_file=path).get_json("scouting/multicast/enabled") == "false"
+
+
+@pytest.mark.parametrize(
+    ("command", "text", "message"),
+    [
+        (["bridge"], None, "no such file"),
+        (["record", "--output", "{tmp}/r.mcap"], '{ mode: "client", connect: {', "zenoh config"),
+        (["agent", "train"], '{ mode: "pilot" }', "unknown variant `pilot`"),
+        (["xpc"], "{ listen_here: 1 }", "unknown field `listen_here`"),
+        (
+            ["router", "--listen", "tcp/127.0.0.1:0"],
+            '{ transport: { auth: { usrpwd: { dictionary_file: "nowhere.txt" } } } }',
+            "nowhere.txt: no such file",
+        ),
+    ],
+)
+def test_a_bad_zenoh_config_is_a_clear_error(tmp_path, capsys, command, text, message):
+    path = tmp_path / "config.json5"
+    if text is not None:
+        path.write_text(text)
+    argv = [word.format(tmp=tmp_path) for word in command]
+    assert main([*argv, "--zenoh-config", str(path)]) == 2
+    err = " ".join(capsys.readouterr().err.split())  # rich wraps long lines
+    assert "error:" in err
+    assert message in err
+    assert "Traceback" not in err
+    assert ".rs:" not in err  # Zenoh's Rust source location is trimmed
