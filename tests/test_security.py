@@ -40,9 +40,12 @@ from bridge.sims import SIMS
 from sim.cli import build_parser, main
 from tests.bus import free_endpoint, stop, wait_until
 
-ZENOH_CONFIGS = Path(__file__).resolve().parent.parent / "docker" / "zenoh"
+REPOSITORY = Path(__file__).resolve().parent.parent
+ZENOH_CONFIGS = REPOSITORY / "docker" / "zenoh"
 READ_ONLY = ("recorder", "monitor")
 DENIED_QUERY_TIMEOUT_S = 1.0
+TARGET_KEY = "skybridge/agent/pilot/target"
+SHIPPED_POLICY = REPOSITORY / "agent" / "policies" / "c172.pt"
 
 
 @pytest.fixture(scope="module")
@@ -57,11 +60,12 @@ def secured_router():
         text=True,
     )
     try:
-        # The shipped client configs wait up to 10 s for their router: no polling needed here.
+        started = next((line for line in process.stderr if "listening on" in line), None)
+        assert started is not None, "the router exited before it listened"
         yield endpoint
     finally:
         stop(process)
-    assert process.returncode == 0, process.stderr.read()
+    assert process.returncode == 0
 
 
 @pytest.fixture(scope="module")
@@ -92,28 +96,58 @@ def telemetry(session: zenoh.Session) -> dict:
     return decode(reply.ok.payload.to_bytes(), GetReply).values[0]
 
 
-def attempt_to_move(session: zenoh.Session) -> None:
-    """Every way the bus offers to change the aircraft's state, sent at once."""
+def achieved(bridge: Bridge, agent: zenoh.Session, session: zenoh.Session) -> set[str]:
+    """What ``session`` achieves of everything the bus offers that changes the aircraft's
+    state, all tried at once: the queries that got an answer, and the puts that reached the
+    bridge or (heard by ``agent``) the autopilot."""
     keys = Keys("c172", "guarded")
-    session.put(keys.instance_verb(0, "ctrl"), encode(Control(action=[1.0, 1.0, 1.0, 1.0])))
-    session.put("skybridge/agent/pilot/target", encode(AgentTarget(heading_deg=90.0)))
-    attempts = [
-        (keys.verb("step"), StepRequest(actions=[[1.0, 1.0, 1.0, 1.0]])),
-        (keys.instance_verb(0, "step"), StepRequest(actions=[[1.0, 1.0, 1.0, 1.0]])),
-        (keys.verb("reset"), ResetRequest(seeds=[99])),
-        (keys.instance_verb(0, "reset"), ResetRequest(seeds=[99])),
-        (keys.instance_verb(0, "pause"), PauseRequest(paused=True)),
-        (keys.instance_verb(0, "set"), SetPoseRequest(altitude_ft=9000.0)),
-        (keys.instance_verb(0, "target"), SetTargetRequest(heading_deg=90.0)),
-        ("skybridge/**", StepRequest(actions=[[1.0, 1.0, 1.0, 1.0]])),  # a wildcard covers step
-    ]
-    pending = [
-        session.get(key, payload=encode(request), timeout=DENIED_QUERY_TIMEOUT_S)
-        for key, request in attempts
-    ]
-    replies = [reply for handler in pending for reply in handler]
-    assert replies == [], "the router let a state-changing query through"
-    session.put(keys.instance_verb(0, "ctrl"), encode(Control(action=[-1.0, -1.0, -1.0, -1.0])))
+    targets: queue.SimpleQueue[str] = queue.SimpleQueue()
+    listener = agent.declare_subscriber(TARGET_KEY, lambda s: targets.put(str(s.key_expr)))
+    time.sleep(0.3)  # the subscription reaches the router
+    step = StepRequest(actions=[[1.0, 1.0, 1.0, 1.0]])
+    attempts = {
+        "step": (keys.instance_verb(0, "step"), step),
+        "batch step": (keys.verb("step"), step),
+        "wildcard step": ("skybridge/**", step),  # it covers the step keys
+        "reset": (keys.instance_verb(0, "reset"), ResetRequest(seeds=[99])),
+        "batch reset": (keys.verb("reset"), ResetRequest(seeds=[99])),
+        "pause": (keys.instance_verb(0, "pause"), PauseRequest(paused=False)),
+        "set": (keys.instance_verb(0, "set"), SetPoseRequest(altitude_ft=5000.0)),
+        "target": (keys.instance_verb(0, "target"), SetTargetRequest(heading_deg=90.0)),
+    }
+    ctrl = bridge.diagnostics()
+    session.put(keys.instance_verb(0, "ctrl"), encode(Control(action=[0.0, 0.0, 0.0, 0.5])))
+    session.put(TARGET_KEY, encode(AgentTarget(heading_deg=90.0)))
+    pending = {
+        name: session.get(key, payload=encode(request), timeout=DENIED_QUERY_TIMEOUT_S)
+        for name, (key, request) in attempts.items()
+    }
+    done = {name for name, replies in pending.items() if [r for r in replies if r.ok]}
+    time.sleep(0.3)  # time for the puts that got through to arrive
+    after = bridge.diagnostics()
+    if (after.accepted_ctrl, after.dropped_ctrl) != (ctrl.accepted_ctrl, ctrl.dropped_ctrl):
+        done.add("ctrl")
+    if not targets.empty():
+        done.add("agent target")
+    listener.undeclare()
+    return done
+
+
+def assert_unmoved(bridge: Bridge, agent: zenoh.Session, attacker: zenoh.Session) -> None:
+    """``attacker`` tries everything and achieves nothing: the bridge served none of its
+    queries, and the aircraft is where it was, neither paused nor reset."""
+    keys = Keys("c172", "guarded")
+    before, counts = telemetry(agent), bridge.diagnostics()
+    assert achieved(bridge, agent, attacker) == set()
+    after = bridge.diagnostics()
+    assert (after.served_queries, after.rejected_queries) == (
+        counts.served_queries,
+        counts.rejected_queries,
+    )
+    assert telemetry(agent) == before
+    (step,) = query(agent, keys.instance_verb(0, "step"), StepRequest(actions=[[0, 0, 0, 0]]))
+    assert step.ok is not None
+    assert telemetry(agent)["time_s"] > before["time_s"]
 
 
 def test_the_agent_identity_steps_resets_and_puts_controls(bus):
@@ -131,34 +165,9 @@ def test_the_agent_identity_steps_resets_and_puts_controls(bus):
     accepted = bridge.diagnostics().accepted_ctrl
     agent.put(keys.instance_verb(0, "ctrl"), encode(Control(action=[0.0, 0.0, 0.0, 0.5])))
     assert wait_until(lambda: bridge.diagnostics().accepted_ctrl == accepted + 1, timeout=5.0)
-
-
-def assert_unmoved(bridge: Bridge, agent: zenoh.Session, attacker: zenoh.Session) -> None:
-    """``attacker`` tries everything; the bridge's state and counters, and what the agent
-    identity hears on the ctrl and target keys, stay as they were."""
-    keys = Keys("c172", "guarded")
-    heard: queue.SimpleQueue[str] = queue.SimpleQueue()
-    listeners = [
-        agent.declare_subscriber(key, lambda s: heard.put(str(s.key_expr)))
-        for key in (keys.instance_verb("*", "ctrl"), "skybridge/agent/*/target")
-    ]
-    before, counts = telemetry(agent), bridge.diagnostics()
-    attempt_to_move(attacker)
-    time.sleep(0.3)  # time for any put that got through to arrive
-    after = bridge.diagnostics()
-    assert (after.served_queries, after.rejected_queries) == (
-        counts.served_queries,
-        counts.rejected_queries,
-    )
-    assert (after.accepted_ctrl, after.dropped_ctrl) == (counts.accepted_ctrl, counts.dropped_ctrl)
-    assert heard.empty(), heard.get()
-    assert telemetry(agent) == before
-    # Neither paused nor reset: the agent identity steps on from the same flight.
-    (step,) = query(agent, keys.instance_verb(0, "step"), StepRequest(actions=[[0, 0, 0, 0]]))
-    assert step.ok is not None
-    assert telemetry(agent)["time_s"] > before["time_s"]
-    for listener in listeners:
-        listener.undeclare()
+    # All of it, but the wildcard step: the bridge answers that with an error (it names no verb).
+    everything = {"step", "batch step", "reset", "batch reset", "pause", "set", "target"}
+    assert achieved(bridge, agent, agent) == everything | {"ctrl", "agent target"}
 
 
 @pytest.mark.parametrize("name", READ_ONLY)
@@ -187,6 +196,21 @@ def test_a_read_only_identity_reads_but_cannot_move_the_aircraft(bus, name):
     )
     assert_unmoved(bridge, agent, reader)
     subscriber.undeclare()
+
+
+# What the adapters' identities may do beyond reading (docs/security.md), and what they may not.
+ADAPTER_RIGHTS = {
+    "xpc": {"ctrl", "pause", "set"},  # X-Plane Connect clients fly by hand
+    "mavlink": {"pause", "agent target"},  # the ground station pauses and sets targets
+}
+
+
+@pytest.mark.parametrize("name", sorted(ADAPTER_RIGHTS))
+def test_an_adapter_identity_may_do_its_job_and_no_more(bus, name):
+    identity, bridge = bus
+    agent = identity("agent")
+    query(agent, Keys("c172", "guarded").instance_verb(0, "reset"), ResetRequest(seeds=[5]))
+    assert achieved(bridge, agent, identity(name)) == ADAPTER_RIGHTS[name]
 
 
 def test_a_session_without_credentials_never_reaches_the_bridge(bus, secured_router):
@@ -297,7 +321,7 @@ def test_multicast_scouting_stays_off_whatever_the_file_says(tmp_path):
     [
         (["bridge"], None, "no such file"),
         (["record", "--output", "{tmp}/r.mcap"], '{ mode: "client", connect: {', "zenoh config"),
-        (["agent", "train"], '{ mode: "pilot" }', "unknown variant `pilot`"),
+        (["agent", "fly", "--policy", str(SHIPPED_POLICY)], '{ mode: "pilot" }', "`pilot`"),
         (["xpc"], "{ listen_here: 1 }", "unknown field `listen_here`"),
         (
             ["router", "--listen", "tcp/127.0.0.1:0"],
