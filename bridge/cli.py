@@ -37,14 +37,15 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         metavar="ENDPOINT",
         help=f"Zenoh endpoint to connect to, repeatable (default {DEFAULT_ROUTER_ENDPOINT}: "
-        "the embedded router; an external zenohd works the same)",
+        "the embedded router; an external zenohd works the same; with --zenoh-config, the "
+        "file's)",
     )
     parser.add_argument(
         "--listen",
         action="append",
         metavar="ENDPOINT",
-        help=f"Zenoh endpoint to listen on, repeatable (default {LOOPBACK_ANY_PORT}; "
-        "a client listens on none)",
+        help=f"Zenoh endpoint to listen on, repeatable (default {LOOPBACK_ANY_PORT}, none for "
+        "a client; with --zenoh-config, the file's)",
     )
     parser.add_argument(
         "--mode",

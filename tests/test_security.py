@@ -304,6 +304,9 @@ def test_command_line_endpoints_and_mode_override_the_file():
     overridden = session_config("peer", ["tcp/127.0.0.1:7001"], ["tcp/127.0.0.1:0"], agent)
     assert settings(overridden) == ('"peer"', '["tcp/127.0.0.1:7001"]', '["tcp/127.0.0.1:0"]')
     assert overridden.get_json("transport/auth/usrpwd/user") == '"agent"'
+    # Without a file: today's peer defaults, and a client listens on nothing.
+    assert settings(session_config()) == ('"peer"', '["tcp/127.0.0.1:7447"]', '["tcp/127.0.0.1:0"]')
+    assert settings(session_config("client"))[2] == "[]"
     # The router's dictionary is found next to its config, from any working directory.
     router = session_config("router", config_file=ZENOH_CONFIGS / "router.json5")
     dictionary = router.get_json("transport/auth/usrpwd/dictionary_file")
