@@ -241,6 +241,7 @@ class MavlinkAdapter:
         self._speaker: Vehicle | None = None  # the vehicle the encoder last spoke as
         self._after_ack: list[Callable[[], None]] = []  # what a command sends once acknowledged
         self.counts = {"commands": 0, "accepted": 0, "denied": 0, "unsupported": 0, "bad": 0}
+        self.ground_stations: set[tuple[int, int]] = set()  # (system, component) heard from
         self.stop = threading.Event()
         self._started = time.monotonic()
         self.bus = Bus(sim, prefix=prefix, timeout=2.0, session=session)
@@ -263,6 +264,11 @@ class MavlinkAdapter:
         ]
 
     # -- counters -------------------------------------------------------------------------------
+
+    @property
+    def sent(self) -> int:
+        """MAVLink messages sent, over every vehicle."""
+        return self.conn.mav.total_packets_sent
 
     @property
     def rejected_signatures(self) -> int:
@@ -544,6 +550,8 @@ class MavlinkAdapter:
                 continue  # a bad signature or a broken frame: counted by pymavlink
             if msg is None:
                 return
+            if msg.get_type() == "HEARTBEAT":
+                self.ground_stations.add((msg.get_srcSystem(), msg.get_srcComponent()))
             handler = getattr(self, f"_handle_{msg.get_type().lower()}", None)
             if handler is None:
                 continue

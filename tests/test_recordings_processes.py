@@ -1,5 +1,5 @@
 """``skybridge record`` as real processes: kill -9 loses at most the last second, SIGTERM
-finishes the file; and the Quickstart's demo records its flight."""
+finishes the file (the Quickstart's ``skybridge up`` recording: tests/test_up.py)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from bridge.protocol import State, decode, encode
 from bridge.session import open_session
 from recordings.inspect import inspect_recording
 from sim.cli import main
-from tests.bus import free_endpoint, stop, wait_until
+from tests.bus import stop, wait_until
 from tests.test_recordings import payloads
 
 KEY = "skybridge/c172/kill/0/state"
@@ -80,31 +80,3 @@ def test_kill_9_loses_at_most_the_last_second_and_sigterm_finishes_the_file(
     recovered = steps_in(out)
     assert recovered[: len(older)] == older
     assert report["recovered"]["messages"] == len(recovered)
-
-
-def test_the_quickstart_demo_records_its_flight_and_says_where(tmp_path):
-    skybridge = Path(sys.executable).with_name("skybridge")
-    result = subprocess.run(
-        [str(skybridge), "demo", "--duration", "5", "--episodes", "0", "--router", free_endpoint()],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
-    assert result.returncode == 0, result.stderr
-    (run,) = tmp_path.glob("runs/demo-*")
-    mcap, png = run / "flight.mcap", run / "flight.png"
-    printed = " ".join(result.stdout.split())  # rich may wrap long lines
-    assert f"recording: runs/{run.name}/flight.mcap" in printed
-    assert f"plot: runs/{run.name}/flight.png" in printed
-    assert png.exists()
-    assert json.loads((run / "summary.json").read_text())["recording"] == str(
-        Path("runs") / run.name / "flight.mcap"
-    )
-    found = inspect_recording(mcap)
-    counts = {t.topic: t.messages for t in found.topics}
-    assert counts["skybridge/c172/embedded/0/state"] == 51  # the reset and 50 steps
-    # one fix per simulated 0.1 s at most, and at most 500 per second of wall clock
-    assert 10 <= counts["foxglove/c172/embedded/0/location"] <= 51
-    assert [(e.seed, e.steps, e.outcome) for e in found.episodes] == [("0", 50, "time_limit")]

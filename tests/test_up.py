@@ -1,0 +1,237 @@
+"""``skybridge up`` as a real process on free loopback ports: a pymavlink ground station and an
+XPC client talk to its adapters while the shipped policy flies the mission; it stops by itself
+after ``--duration`` or in order on SIGINT, and the MCAP is finished either way."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import re
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from bridge.mavlink import mav, mavutil
+from recordings.inspect import inspect_recording
+from recordings.reader import iter_messages, open_recording
+from sim.cli import main
+from sim.fdm import M_PER_FT
+from tests.bus import free_endpoint, stop
+
+SKYBRIDGE = Path(sys.executable).with_name("skybridge")
+STOP_ORDER = ("autopilot", "xpc", "mavlink", "recorder", "bridge", "router")
+STATE_KEY = "skybridge/c172/embedded/0/state"
+EVENT_KEY = "skybridge/c172/embedded/0/event"
+STATUS_KEY = "skybridge/agent/mission/status"
+GETP = b"GETP\x00\x00"  # aircraft 0's position
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+class Clients:
+    """A MAVLink ground station and an XPC client on loopback, polled while ``up`` runs."""
+
+    def __init__(self) -> None:
+        self.mavlink_port, self.xpc_port = free_udp_port(), free_udp_port()
+        self.gcs = mavutil.mavlink_connection(
+            f"udpin:127.0.0.1:{self.mavlink_port}", source_system=255, source_component=190
+        )
+        self.xpc = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.xpc.bind(("127.0.0.1", 0))
+        self.xpc.setblocking(False)
+        self.received: dict[str, list] = {}
+        self.posi: list[bytes] = []
+        self._next_heartbeat = 0.0
+
+    def arguments(self) -> list[str]:
+        return [
+            "--router", free_endpoint(),
+            "--mavlink-out", f"udpout:127.0.0.1:{self.mavlink_port}",
+            "--xpc-port", str(self.xpc_port),
+        ]  # fmt: skip
+
+    def poll(self) -> None:
+        """Read what came, send a GCS heartbeat once a second and a GETP each time."""
+        while (msg := self.gcs.recv_match(blocking=False)) is not None:
+            self.received.setdefault(msg.get_type(), []).append(msg)
+        if time.monotonic() >= self._next_heartbeat and "HEARTBEAT" in self.received:
+            # A GCS heartbeat: udpin replies to the adapter's address, learnt from its messages.
+            self.gcs.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            self._next_heartbeat = time.monotonic() + 1.0
+        with contextlib.suppress(BlockingIOError, ConnectionRefusedError):
+            while True:
+                self.posi.append(self.xpc.recv(1024))
+        with contextlib.suppress(OSError):
+            self.xpc.sendto(GETP, ("127.0.0.1", self.xpc_port))
+
+    def close(self) -> None:
+        self.gcs.close()
+        self.xpc.close()
+
+
+@contextlib.contextmanager
+def skybridge_up(cwd: Path, *args: str) -> Iterator[tuple[subprocess.Popen, Clients]]:
+    clients = Clients()
+    process = subprocess.Popen(
+        [str(SKYBRIDGE), "up", *clients.arguments(), *args],
+        cwd=cwd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        yield process, clients
+    finally:
+        stop(process)
+        clients.close()
+
+
+def stop_lines(output: str) -> list[str]:
+    return re.findall(r"^stopped (\w+):", output, flags=re.MULTILINE)
+
+
+def check_ground_station_and_xpc(clients: Clients) -> None:
+    heartbeats = [m for m in clients.received["HEARTBEAT"] if m.get_srcSystem() == 1]
+    assert heartbeats
+    assert heartbeats[-1].type == mav.MAV_TYPE_FIXED_WING
+    position = clients.received["GLOBAL_POSITION_INT"][-1]
+    assert 5000 < position.alt / 1000 / M_PER_FT < 7000  # mm above sea level, around 6000 ft
+    (reply, *_) = clients.posi
+    assert len(reply) == 34
+    assert reply[:4] == b"POSI"
+    altitude_m = struct.unpack_from("<fff", reply, 6)[2]
+    assert 5000 < altitude_m / M_PER_FT < 7000
+
+
+def recorded(path: Path, topic: str) -> list[dict]:
+    with open_recording(path) as reader:
+        return [json.loads(m.data) for _, _, m in iter_messages(reader, [topic])]
+
+
+def test_up_runs_the_stack_flies_the_mission_and_stops_by_itself(tmp_path):
+    # 170 simulated seconds (every waypoint) at 40x: at least 4.25 s of wall clock to talk in.
+    with skybridge_up(tmp_path, "--duration", "170", "--speed", "40") as (process, clients):
+        deadline = time.monotonic() + 60
+        while process.poll() is None and time.monotonic() < deadline:
+            clients.poll()
+            time.sleep(0.05)
+        output, errors = process.communicate(timeout=10)
+    assert process.returncode == 0, errors
+    check_ground_station_and_xpc(clients)
+
+    assert "stopping everything in order (end of flight)" in output
+    assert stop_lines(output) == list(STOP_ORDER)
+    table = output[output.index("skybridge up: c172-ppo flies the mission, 40x real time") :]
+    for service in STOP_ORDER:
+        assert re.search(rf"^│ {service} +│ stopped", table, flags=re.MULTILINE), service
+    (run,) = tmp_path.glob("runs/up-*")  # the default output folder
+    printed = " ".join(output.split())  # rich wraps long lines
+    for line in (f"recording: runs/{run.name}/flight.mcap", f"plot: runs/{run.name}/flight.png"):
+        assert line in printed
+    assert f"summary: runs/{run.name}/summary.json" in printed
+    assert (run / "flight.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    summary = json.loads((run / "summary.json").read_text())
+    assert (summary["outcome"], summary["duration_s"], summary["steps"]) == (
+        "time_limit",
+        170,
+        1700,
+    )
+    assert (summary["targets_put"], summary["stopped_by"]) == (3, "end of flight")
+    assert "ground stations seen: 1" in summary["services"]["mavlink"]
+    handled = int(summary["services"]["xpc"].split()[0])
+    assert handled >= len(clients.posi) >= 1
+
+    mcap = run / "flight.mcap"
+    found = inspect_recording(mcap)  # finished: it has its summary and statistics
+    counts = {t.topic: t.messages for t in found.topics}
+    assert counts[STATE_KEY] == 1701  # the reset and every step
+    assert [(e.seed, e.steps, e.outcome) for e in found.episodes] == [("0", 1700, "time_limit")]
+    # The mission's targets went agent key -> autopilot -> bridge, whose events were recorded.
+    assert counts["skybridge/agent/mission/target"] == 3
+    changes = [e["detail"] for e in recorded(mcap, EVENT_KEY) if e["kind"] == "target_change"]
+    assert changes == [
+        "heading_deg=254 altitude_ft=6000",
+        "heading_deg=254 altitude_ft=6300",
+        "heading_deg=164 altitude_ft=6000",
+    ]
+
+
+def test_sigint_stops_everything_in_order_and_finishes_the_recording(tmp_path):
+    out = tmp_path / "out"
+    with skybridge_up(tmp_path, "--speed", "20", "--out", str(out)) as (process, clients):
+        deadline = time.monotonic() + 30
+        flying = False  # the autopilot's status reached the adapter: its HEARTBEAT says so
+        while not flying and process.poll() is None and time.monotonic() < deadline:
+            clients.poll()
+            flying = any(m.custom_mode == 1 for m in clients.received.get("HEARTBEAT", []))
+            time.sleep(0.05)
+        assert flying, process.stderr.read() if process.poll() is not None else "not flying"
+        time.sleep(1.0)
+        process.send_signal(signal.SIGINT)
+        output, errors = process.communicate(timeout=20)
+    assert process.returncode == 0, errors
+    assert "stopping everything in order (signal)" in output
+    assert stop_lines(output) == list(STOP_ORDER)
+    summary = json.loads((out / "summary.json").read_text())
+    assert (summary["outcome"], summary["stopped_by"]) == ("stopped", "signal")
+    steps = summary["steps"]
+    assert steps > 100  # over 10 simulated seconds flown before the stop
+
+    # A finished file with every step up to the stop, then the autopilot's "stopped" status:
+    # the agent stopped before the recorder did.
+    mcap = out / "flight.mcap"
+    found = inspect_recording(mcap)
+    assert [(e.episode, e.outcome) for e in found.episodes] == [(1, "unfinished")]
+    states = recorded(mcap, STATE_KEY)
+    assert [s["step"] for s in states] == list(range(steps + 1))
+    statuses = recorded(mcap, STATUS_KEY)
+    assert statuses[-1]["mode"] == "stopped"
+    assert all(s["mode"] == "autopilot" for s in statuses[:-1])
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--duration", "0"], "--duration must be > 0"),
+        (["--speed", "-1"], "--speed must be >= 0"),
+        (["--xpc-port", "70000"], "--xpc-port must be 0..65535"),
+        (["--policy", "nope.pt"], "no such file"),
+    ],
+)
+def test_up_rejects_bad_input_before_starting_anything(tmp_path, capsys, args, message):
+    assert main(["up", "--out", str(tmp_path), *args]) == 2
+    assert message in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())  # nothing started, nothing written
+
+
+@pytest.mark.parametrize("adapter", ["xpc", "mavlink"])
+def test_a_taken_port_is_a_clear_error_and_what_started_stops(tmp_path, capsys, adapter):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        option = (
+            ["--xpc-port", str(port)]
+            if adapter == "xpc"
+            else ["--mavlink-out", f"udpin:127.0.0.1:{port}"]
+        )
+        code = main(["up", "--out", str(tmp_path), "--router", free_endpoint(), *option])
+    printed = capsys.readouterr()
+    assert code == 2
+    assert f"error: {adapter}: cannot" in " ".join(printed.err.split())
+    assert f"127.0.0.1:{port}" in printed.err
+    assert "Traceback" not in printed.out + printed.err
+    before = ("mavlink", "recorder", "bridge", "router") if adapter == "xpc" else STOP_ORDER[3:]
+    assert stop_lines(printed.out) == list(before)  # what started before it, stopped in order
+    inspect_recording(tmp_path / "flight.mcap")  # finished, though nothing flew
