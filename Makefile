@@ -6,8 +6,10 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test lint format bench policy swarm-policies drone-policies clean
 
+# The Quickstart: the whole stack (`skybridge up`) for the four-minute mission at 4x real
+# time, about a minute of wall clock; then everything stops in order.
 demo: $(STAMP)
-	$(BIN)/skybridge demo
+	$(BIN)/skybridge up --duration 240 --speed 4
 
 test: $(STAMP) lint
 	$(BIN)/python -m pytest

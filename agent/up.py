@@ -302,7 +302,10 @@ def start_services(
     session = bridge.session  # the other services share the bridge's session
 
     row = stack.enter_context(board.service("recorder"))
-    recorder = stack.enter_context(recording(session, out / RECORDING_NAME))
+    try:
+        recorder = stack.enter_context(recording(session, out / RECORDING_NAME))
+    except OSError as exc:
+        raise StartFailed(f"recorder: {exc}") from None
 
     def recorded() -> str:
         size = sum(path.stat().st_size for path in recorder.paths if path.exists())
@@ -321,7 +324,7 @@ def start_services(
         row,
         lambda: (
             f"{mavlink.sent} messages sent to {args.mavlink_out}, "
-            f"{len(mavlink.ground_stations)} ground stations seen"
+            f"ground stations seen: {len(mavlink.ground_stations)}"
         ),
         mavlink.run,
         mavlink.stop,
