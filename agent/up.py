@@ -33,7 +33,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from rich.console import Console
 from rich.live import Live
@@ -53,6 +53,7 @@ SERVICES = ("router", "bridge", "autopilot", "recorder", "mavlink", "xpc")  # th
 SIM = "c172:hold"
 AGENT_NAME = "mission"
 RECORDING_NAME = "flight.mcap"
+T = TypeVar("T")
 STATE_STYLES = {"running": "green", "stopping": "yellow", "stopped": "dim", "failed": "red"}
 
 
@@ -272,40 +273,29 @@ def start_services(
     out: Path,
 ) -> MissionFlight:
     """Start every service in order on ``stack`` (which stops them in reverse)."""
-    row = stack.enter_context(board.service("router"))
-    router = stack.enter_context(embedded_router(args.router))
+    row, router = start(stack, board, "router", lambda: embedded_router(args.router))
     if router is None:
         board.started(stack, row, lambda: f"joined the router on {args.router}")
     else:
+        peers = router.info.peers_zid
         board.started(
-            stack,
-            row,
-            lambda: (
-                f"listening on {args.router}, "
-                f"{len(list(router.info.peers_zid()))} sessions connected"
-            ),
+            stack, row, lambda: f"listening on {args.router}, {len(list(peers()))} peers connected"
         )
 
-    row = stack.enter_context(board.service("bridge"))
-    try:
-        bridge = stack.enter_context(hosted_bridge(SIM, router=args.router))
-    except ValueError as exc:
-        raise StartFailed(f"bridge: {exc}") from None
+    row, bridge = start(stack, board, "bridge", lambda: hosted_bridge(SIM, router=args.router))
+    served = bridge.diagnostics
     board.started(
         stack,
         row,
         lambda: (
-            f"lockstep, 1 x {SIM} as {bridge.keys.bridge}, "
-            f"{bridge.diagnostics().served_queries} queries served"
+            f"lockstep, 1 x {SIM} as {bridge.keys.bridge}, {served().served_queries} queries served"
         ),
     )
     session = bridge.session  # the other services share the bridge's session
 
-    row = stack.enter_context(board.service("recorder"))
-    try:
-        recorder = stack.enter_context(recording(session, out / RECORDING_NAME))
-    except OSError as exc:
-        raise StartFailed(f"recorder: {exc}") from None
+    row, recorder = start(
+        stack, board, "recorder", lambda: recording(session, out / RECORDING_NAME), OSError
+    )
 
     def recorded() -> str:
         size = sum(path.stat().st_size for path in recorder.paths if path.exists())
@@ -313,52 +303,74 @@ def start_services(
 
     board.started(stack, row, recorded)
 
-    row = stack.enter_context(board.service("mavlink"))
-    try:
-        mavlink = MavlinkAdapter(session, args.mavlink_out)
-    except ValueError as exc:
-        raise StartFailed(f"mavlink: {exc}") from None
-    stack.callback(mavlink.close)
+    row, mavlink = start(
+        stack,
+        board,
+        "mavlink",
+        lambda: contextlib.closing(MavlinkAdapter(session, args.mavlink_out)),
+    )
+    stations = mavlink.ground_stations
     board.started_thread(
         stack,
         row,
         lambda: (
             f"{mavlink.sent} messages sent to {args.mavlink_out}, "
-            f"ground stations seen: {len(mavlink.ground_stations)}"
+            f"ground stations seen: {len(stations)}"
         ),
         mavlink.run,
         mavlink.stop,
     )
 
-    row = stack.enter_context(board.service("xpc"))
-    try:
-        xpc = XpcServer(session, bridge.keys.bridge, args.xpc_host, args.xpc_port)
-    except (LookupError, ValueError) as exc:
-        raise StartFailed(f"xpc: {exc}") from None
-    stack.callback(xpc.close)
+    row, xpc = start(
+        stack,
+        board,
+        "xpc",
+        lambda: contextlib.closing(
+            XpcServer(session, bridge.keys.bridge, args.xpc_host, args.xpc_port)
+        ),
+        (LookupError, ValueError),
+    )
     host, port = xpc.address
+    counts = xpc.counts
     board.started_thread(
         stack,
         row,
         lambda: (
-            f"{xpc.counts['handled']} datagrams handled, {xpc.counts['replies']} replies, "
+            f"{counts['handled']} datagrams handled, {counts['replies']} replies, "
             f"on udp {host}:{port}"
         ),
         xpc.serve,
         xpc.stop,
     )
 
-    row = stack.enter_context(board.service("autopilot"))
-    try:
-        autopilot = Autopilot(session, policy, bridge.keys.bridge, name=AGENT_NAME)
-    except (ValueError, RuntimeError) as exc:
-        raise StartFailed(f"autopilot: {exc}") from None
-    stack.callback(autopilot.close)
+    row, autopilot = start(
+        stack,
+        board,
+        "autopilot",
+        lambda: contextlib.closing(Autopilot(session, policy, bridge.keys.bridge, name=AGENT_NAME)),
+        (ValueError, RuntimeError),
+    )
     publisher = session.declare_publisher(autopilot.keys.target)
     stack.callback(publisher.undeclare)
     mission = MissionFlight(autopilot, publisher, args.seed, args.duration, args.speed)
     board.started_thread(stack, row, lambda: describe(mission), mission.fly, autopilot.stop)
     return mission
+
+
+def start(
+    stack: contextlib.ExitStack,
+    board: StatusBoard,
+    name: str,
+    open_service: Callable[[], contextlib.AbstractContextManager[T]],
+    failures: type[Exception] | tuple[type[Exception], ...] = ValueError,
+) -> tuple[ServiceRow, T]:
+    """Open service ``name`` on ``stack`` under its row of ``board``; what it raises of
+    ``failures`` (a port taken, a bad endpoint) becomes one :class:`StartFailed` line."""
+    row = stack.enter_context(board.service(name))
+    try:
+        return row, stack.enter_context(open_service())
+    except failures as exc:
+        raise StartFailed(f"{name}: {exc}") from None
 
 
 def describe(mission: MissionFlight) -> str:
