@@ -12,8 +12,8 @@ live table shows every service and what it has done.
 Pace: ``--speed`` is the multiple of real time the autopilot steps at; the default, 1, is
 real time, what a ground station watching expects; 0 steps as fast as the bridge answers.
 ``--duration S`` flies S simulated seconds as one episode, then stops (at speed X that takes
-S / X seconds of wall clock); without it the mission repeats in episodes of 240 s until
-Ctrl-C.
+S / X seconds of wall clock, if the bridge keeps up); without it the mission repeats in
+episodes of 240 s until Ctrl-C.
 
 Ctrl-C or SIGTERM (or the end of ``--duration``) stops everything in order: the autopilot,
 then the adapters, then the recorder (which finishes the MCAP), the bridge and the router.
@@ -182,7 +182,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="step at X times real time; 0 = lockstep as fast as the bridge answers "
         "(default 1, real time)",
     )
-    parser.add_argument("--policy", type=Path, default=SHIPPED_POLICY, help="policy file")
+    parser.add_argument(
+        "--policy",
+        type=Path,
+        default=SHIPPED_POLICY,
+        help="policy file (default: the shipped agent/policies/c172.pt)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the flight (default 0)")
     parser.add_argument(
         "--out",

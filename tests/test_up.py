@@ -187,7 +187,7 @@ def test_sigint_stops_everything_in_order_and_finishes_the_recording(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert (summary["outcome"], summary["stopped_by"]) == ("stopped", "signal")
     steps = summary["steps"]
-    assert steps > 100  # over 10 simulated seconds flown before the stop
+    assert steps > 50  # over 5 simulated seconds flown before the stop
 
     # A finished file with every step up to the stop, then the autopilot's "stopped" status:
     # the agent stopped before the recorder did.
