@@ -74,3 +74,10 @@ def test_drone_bench_trains_evaluates_and_times_the_env(tmp_path):
     assert "landing success, 20 seeded episodes" in out
     assert "single, gymnasium.make" in out
     assert (tmp_path / "bench.json").is_file()
+
+
+def test_scaleout_bench_trains_on_one_two_and_three_bridges():
+    port = free_endpoint().rsplit(":", 1)[1]
+    out = bench("scaleout.py", "--envs", "6", "--rounds", "1", "--updates", "1", "--port", port)
+    assert "x one bridge" in out
+    assert [line.split()[0] for line in out.splitlines()[-3:]] == ["1", "2", "3"]
