@@ -263,9 +263,14 @@ def test_peers_with_a_dictionary_would_bypass_the_acl(secured_router):
             "peer", [listen], [], config_file=ZENOH_CONFIGS / "recorder.json5"
         )
         stack.callback(recorder_peer.close)
-        assert wait_until(lambda: list(recorder_peer.info.peers_zid()), timeout=5.0)
-        recorder_peer.put("skybridge/c172/guarded/0/ctrl", b"direct")
-        assert received.get(timeout=5.0) == b"direct"
+        assert wait_until(lambda: list(recorder_peer.info.peers_zid()), timeout=10.0)
+
+        def put_arrives() -> bool:  # until the subscriber's declaration has reached the peer
+            recorder_peer.put("skybridge/c172/guarded/0/ctrl", b"direct")
+            return not received.empty()
+
+        assert wait_until(put_arrives, timeout=10.0, interval=0.1)
+        assert received.get_nowait() == b"direct"
 
 
 def subcommands(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()):
