@@ -61,6 +61,7 @@ from rich.console import Console
 
 from bridge.cli import add_bus_arguments, open_bus_session, stop_on_signals
 from bridge.client import Bus
+from bridge.health import add_service_name_argument
 from bridge.protocol import (
     DEFAULT_PREFIX,
     AgentKeys,
@@ -73,6 +74,7 @@ from bridge.protocol import (
     PauseReply,
     PauseRequest,
     ProtocolError,
+    ServiceKeys,
     State,
     decode,
     encode,
@@ -782,6 +784,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="sign every message and refuse unsigned commands (32 bytes or 64 hex digits)",
     )
     parser.add_argument("--sim", default="c172", help="sim whose aircraft to present")
+    add_service_name_argument(parser, "mavlink")
     add_bus_arguments(parser)
     parser.set_defaults(handler=run)
 
@@ -791,6 +794,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         key = None if args.signing_key is None else read_signing_key(args.signing_key)
         Keys(args.sim, "*", args.prefix)
+        service = ServiceKeys("mavlink", args.name, args.prefix)
         session = open_bus_session(args)
     except (OSError, ValueError) as exc:
         console.print(f"[red]error:[/red] {exc}")
@@ -803,6 +807,7 @@ def run(args: argparse.Namespace) -> int:
             console.print(f"[red]error:[/red] {exc}")
             return 2
         stack.callback(adapter.close)
+        stack.callback(session.liveliness().declare_token(service.token).undeclare)
         stack.callback(stop_on_signals(adapter.stop))
         signed = ", signed" if key else ""
         console.print(f"mavlink: {args.sim} aircraft as MAVLink 2 vehicles on {args.out}{signed}")

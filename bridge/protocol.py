@@ -28,6 +28,13 @@ and for an agent named ``A`` (the trainer or the autopilot service)::
     <prefix>/agent/A/status       publication: what the autopilot is doing (a few times a second)
     <prefix>/agent/A/metrics      publication: training figures after every update
 
+and for a service of kind ``K`` named ``N`` (the recorder, the MAVLink and XPC adapters)::
+
+    <prefix>/service/K/N          liveliness token of the service, while it runs
+
+Every long-running process declares one token: a bridge its ``<prefix>/S/B``, an agent its
+``<prefix>/agent/A``, a service its ``<prefix>/service/K/N`` (``skybridge health`` probes them).
+
 A query is answered with exactly one reply: the ``*Reply`` message, or an error reply
 (:class:`ErrorReply`, sent with Zenoh's ``reply_err``).
 """
@@ -55,6 +62,9 @@ Name = Annotated[str, Meta(pattern=r"^[A-Za-z0-9_.-]{1,64}$")]
 QUERY_VERBS = ("step", "reset", "pause", "get", "set", "target", "step_agents")
 BRIDGE_VERBS = (*QUERY_VERBS, "info", "agents")
 _CHUNK = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+# Key chunks right under the prefix that hold other keys than a sim's.
+RESERVED_SIM_NAMES = ("agent", "service")
+SERVICE_KINDS = ("recorder", "mavlink", "xpc")
 
 
 class Message(Struct, forbid_unknown_fields=True):
@@ -431,8 +441,8 @@ class Keys:
 
     def __post_init__(self) -> None:
         check_name("sim", self.sim)
-        if self.sim == "agent":
-            raise ValueError("'agent' names the agents' keys, not a sim")
+        if self.sim in RESERVED_SIM_NAMES:
+            raise ValueError(f"{self.sim!r} names the {self.sim}s' keys, not a sim")
         if self.bridge != "*":
             check_name("bridge", self.bridge)
         for part in self.prefix.split("/"):
@@ -485,3 +495,25 @@ class AgentKeys:
     @property
     def metrics(self) -> str:
         return f"{self.base}/metrics"
+
+
+@dataclass(frozen=True)
+class ServiceKeys:
+    """The liveliness token of one service: ``kind`` is one of :data:`SERVICE_KINDS`."""
+
+    kind: str
+    name: str
+    prefix: str = DEFAULT_PREFIX
+
+    def __post_init__(self) -> None:
+        if self.kind not in SERVICE_KINDS:
+            raise ValueError(
+                f"service kind must be one of {list(SERVICE_KINDS)}, got {self.kind!r}"
+            )
+        check_name("service name", self.name)
+        for part in self.prefix.split("/"):
+            check_name("prefix part", part)
+
+    @property
+    def token(self) -> str:
+        return f"{self.prefix}/service/{self.kind}/{self.name}"

@@ -51,6 +51,7 @@ from rich.console import Console
 
 from bridge.cli import add_bus_arguments, open_bus_session, stop_on_signals
 from bridge.client import BridgeError, BridgeLost, BridgeRejected, Bus
+from bridge.health import add_service_name_argument
 from bridge.protocol import (
     DEFAULT_PREFIX,
     Control,
@@ -61,6 +62,7 @@ from bridge.protocol import (
     PauseReply,
     PauseRequest,
     ProtocolError,
+    ServiceKeys,
     SetPoseReply,
     SetPoseRequest,
     decode,
@@ -494,6 +496,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "the plugin since v1.3-rc6)",
     )
     parser.add_argument("--sim", default="c172", help="sim of the bridge")
+    add_service_name_argument(parser, "xpc")
     add_bus_arguments(parser)
     parser.set_defaults(handler=run)
 
@@ -504,6 +507,7 @@ def run(args: argparse.Namespace) -> int:
         console.print(f"[red]error:[/red] --port must be 0..65535, got {args.port}")
         return 2
     try:
+        service = ServiceKeys("xpc", args.name, args.prefix)
         session = open_bus_session(args)
     except ValueError as exc:
         console.print(f"[red]error:[/red] {exc}")
@@ -518,6 +522,7 @@ def run(args: argparse.Namespace) -> int:
             console.print(f"[red]error:[/red] {exc}")
             return 2
         stack.callback(server.close)
+        stack.callback(session.liveliness().declare_token(service.token).undeclare)
         stack.callback(stop_on_signals(server.stop))
         host, port = server.address
         console.print(

@@ -17,6 +17,8 @@ from rich.live import Live
 from rich.table import Table
 
 from bridge.cli import add_bus_arguments, open_bus_session, stop_on_signals
+from bridge.health import add_service_name_argument
+from bridge.protocol import ServiceKeys
 from recordings.inspect import Inspection, RecoverReport, inspect_recording, recover
 from recordings.plot import plot_recording
 from recordings.reader import RecordingError
@@ -71,10 +73,10 @@ def register_record(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "-o",
         "--output",
-        type=Path,
         default=None,
         metavar="PATH",
-        help="the MCAP file (default runs/record-<time>.mcap); with rotation, PATH-000.mcap, ...",
+        help="the MCAP file, or a folder (one that exists, or PATH ending in /) for "
+        "record-<time>.mcap in it (default runs/); with rotation, NAME-000.mcap, ...",
     )
     _add_keys(parser, "record")
     parser.add_argument(
@@ -90,8 +92,20 @@ def register_record(subparsers: argparse._SubParsersAction) -> None:
         "--no-foxglove", action="store_true", help="raw bus channels only, no derived ones"
     )
     parser.add_argument("--fsync", action="store_true", help="fsync at every flush")
+    add_service_name_argument(parser, "recorder")
     add_bus_arguments(parser)
     parser.set_defaults(handler=run_record)
+
+
+def recording_path(output: str | None) -> Path:
+    """``-o``: the file itself, or a folder (existing, or written with a trailing ``/``) that
+    gets a new ``record-<time>.mcap``, so a restarted recorder never overwrites a recording."""
+    name = time.strftime("record-%Y%m%d-%H%M%S.mcap")
+    if output is None:
+        return Path("runs") / name
+    if output.endswith("/") or Path(output).is_dir():
+        return Path(output) / name
+    return Path(output)
 
 
 def _status(stats: RecorderStats, path: Path, elapsed: float) -> str:
@@ -103,8 +117,9 @@ def _status(stats: RecorderStats, path: Path, elapsed: float) -> str:
 
 def run_record(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
-    path = args.output or Path("runs") / time.strftime("record-%Y%m%d-%H%M%S.mcap")
+    path = recording_path(args.output)
     try:
+        service = ServiceKeys("recorder", args.name, args.prefix)
         config = RecorderConfig(
             keys=tuple(args.keys),
             prefix=args.prefix,
@@ -125,6 +140,7 @@ def run_record(args: argparse.Namespace) -> int:
     except OSError as exc:
         session.close()
         return _error(console, f"{path}: {exc.strerror or exc}")
+    token = session.liveliness().declare_token(service.token)
     console.print(f"recording {', '.join(config.expressions)} into {path}; Ctrl-C stops")
     started = time.monotonic()
     try:
@@ -135,6 +151,7 @@ def run_record(args: argparse.Namespace) -> int:
                 if args.duration is not None and elapsed >= args.duration:
                     break
     finally:
+        token.undeclare()
         stats = recorder.close()
         session.close()
     files = ", ".join(str(p) for p in recorder.paths)

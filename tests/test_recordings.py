@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -21,6 +22,7 @@ from bridge.server import Bridge
 from bridge.session import open_session
 from bridge.sims import SIMS
 from recordings.channels import BUS, DERIVED, SOURCE
+from recordings.cli import recording_path
 from recordings.foxglove import Deriver, LocationFix
 from recordings.inspect import inspect_recording, recover
 from recordings.recorder import Recorder, RecorderConfig, recording
@@ -416,3 +418,14 @@ def test_recorder_config_rejects_bad_values():
     with pytest.raises(ValueError, match="prefix part"):
         RecorderConfig(prefix="sky*")
     assert RecorderConfig(keys=("a/**", "a/b", "c/*")).expressions == ("a/**", "c/*")
+
+
+def test_record_output_names_a_file_or_a_folder_for_a_new_file(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert recording_path("a/flight.mcap") == Path("a/flight.mcap")
+    assert re.fullmatch(r"runs/record-\d{8}-\d{6}\.mcap", str(recording_path(None)))
+    (tmp_path / "existing").mkdir()
+    for folder in ("existing", "new/"):  # a folder that exists, or one written with a '/'
+        path = recording_path(folder)
+        assert path.parent == Path(folder)
+        assert re.fullmatch(r"record-\d{8}-\d{6}\.mcap", path.name)
