@@ -7,6 +7,7 @@ import contextlib
 import json
 import queue
 import re
+import shlex
 import subprocess
 import sys
 import threading
@@ -17,12 +18,14 @@ import pytest
 from agent.fly import Autopilot
 from agent.governor import GovernedPolicy
 from agent.policy import load_file, load_policy
+from agent.service import MODE_VARIABLE
 from agent.sims import AGENT_SIMS
 from agent.trainer import CHECKPOINT_FORMAT
 from bridge.client import RemoteEnv
 from bridge.protocol import AgentKeys, AgentStatus, AgentTarget, TrainingMetrics, decode, encode
 from bridge.session import open_session
 from recordings.reader import iter_messages, open_recording
+from sim.cli import main
 from sim.tasks import wrap_degrees
 from tests.bus import free_endpoint, sigterm_once_written, wait_until
 
@@ -188,6 +191,32 @@ def test_train_over_the_bus_publishes_metrics(tmp_path, router_endpoint, hosted)
     assert any(m.episodes > 0 for m in received)  # 2 s episodes end within the run
     subscriber.undeclare()
     session.close()
+
+
+def test_service_runs_the_mode_its_environment_variable_names(
+    tmp_path, router_endpoint, monkeypatch, capsys
+):
+    run = ["--steps", "32", "--run-dir", str(tmp_path), "--quiet", "--connect", router_endpoint]
+    train = shlex.join([*run, *TRAIN_FAST])
+    service = ["agent", "service", "--fly=--policy missing.pt", f"--train={train}"]
+    monkeypatch.setenv(MODE_VARIABLE, "train")
+    assert main(service) == 0
+    assert load_file(tmp_path / "checkpoint.pt", CHECKPOINT_FORMAT)["global_step"] == 32
+    monkeypatch.setenv(MODE_VARIABLE, "fly")
+    assert main(service) == 2  # agent fly ran, and refused its policy file
+    assert "missing.pt: no such file" in capsys.readouterr().err
+
+
+def test_service_refuses_an_unknown_mode_and_bad_arguments_of_either_mode(monkeypatch, capsys):
+    monkeypatch.delenv(MODE_VARIABLE, raising=False)
+    assert main(["agent", "service", "--fly=--policy p.pt"]) == 2
+    assert f"set {MODE_VARIABLE} to one of fly, train (got None)" in capsys.readouterr().err
+    monkeypatch.setenv(MODE_VARIABLE, "train")
+    assert main(["agent", "service", "--fly=--policy p.pt"]) == 2
+    assert "no --train arguments" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # the mode not chosen is checked too, by its own parser
+        main(["agent", "service", "--fly=--policy p.pt", "--train=--algo dqn"])
+    assert "skybridge agent train: error: argument --algo" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(
