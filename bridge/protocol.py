@@ -431,6 +431,13 @@ def check_name(kind: str, name: str) -> str:
     return name
 
 
+def check_prefix(prefix: str) -> str:
+    """A key prefix: one or more chunks (see :func:`check_name`) joined by ``/``."""
+    for part in prefix.split("/"):
+        check_name("prefix part", part)
+    return prefix
+
+
 @dataclass(frozen=True)
 class Keys:
     """The key expressions of one bridge (or, with ``bridge="*"``, of every bridge of a sim)."""
@@ -445,8 +452,7 @@ class Keys:
             raise ValueError(f"{self.sim!r} names the {self.sim}s' keys, not a sim")
         if self.bridge != "*":
             check_name("bridge", self.bridge)
-        for part in self.prefix.split("/"):
-            check_name("prefix part", part)
+        check_prefix(self.prefix)
 
     @property
     def base(self) -> str:
@@ -476,8 +482,7 @@ class AgentKeys:
     def __post_init__(self) -> None:
         if self.agent != "*":
             check_name("agent", self.agent)
-        for part in self.prefix.split("/"):
-            check_name("prefix part", part)
+        check_prefix(self.prefix)
 
     @property
     def base(self) -> str:
@@ -511,8 +516,7 @@ class ServiceKeys:
                 f"service kind must be one of {list(SERVICE_KINDS)}, got {self.kind!r}"
             )
         check_name("service name", self.name)
-        for part in self.prefix.split("/"):
-            check_name("prefix part", part)
+        check_prefix(self.prefix)
 
     @property
     def token(self) -> str:

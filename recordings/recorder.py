@@ -66,7 +66,7 @@ from bridge.protocol import (
     Event,
     ProtocolError,
     State,
-    check_name,
+    check_prefix,
     decode,
 )
 from recordings import foxglove
@@ -107,8 +107,7 @@ class RecorderConfig:
     fsync: bool = False  # also fsync at every flush (power loss, not just a killed process)
 
     def __post_init__(self) -> None:
-        for part in self.prefix.split("/"):
-            check_name("prefix part", part)
+        check_prefix(self.prefix)
         if self.rotate_bytes is not None and self.rotate_bytes < 4096:
             raise ValueError(f"rotate_bytes must be at least 4096, got {self.rotate_bytes}")
         if self.rotate_s is not None and self.rotate_s <= 0:
