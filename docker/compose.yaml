@@ -271,12 +271,12 @@ services:
       - --signing-key
       - /run/secrets/mavlink-signing-key
       - --zenoh-config
-      - /etc/skybridge/zenoh/agent.json5
+      - /etc/skybridge/zenoh/mavlink.json5
       - --connect
       - tcp/router:7447
     secrets:
-      - source: zenoh-agent
-        target: /etc/skybridge/zenoh/agent.json5
+      - source: zenoh-mavlink
+        target: /etc/skybridge/zenoh/mavlink.json5
       - source: mavlink-signing-key
         target: /run/secrets/mavlink-signing-key
     ports:
@@ -296,13 +296,14 @@ services:
         - --timeout
         - "5"
         - --zenoh-config
-        - /etc/skybridge/zenoh/agent.json5
+        - /etc/skybridge/zenoh/mavlink.json5
         - --connect
         - tcp/router:7447
 
   # X-Plane Connect on UDP 49009 for the C172s of bridge c172. XPC's CTRL, POSI and SIMU move
-  # the aircraft, so the adapter runs as the agent identity, and, XPC having no
-  # authentication, its port is published on the host's loopback only.
+  # the aircraft: the xpc identity may put controls, pause and place them, never step, reset
+  # or retarget (docs/security.md); XPC having no authentication, the port is published on
+  # the host's loopback only.
   xpc:
     <<: *skybridge
     command:
@@ -315,12 +316,12 @@ services:
       - --bridge
       - c172
       - --zenoh-config
-      - /etc/skybridge/zenoh/agent.json5
+      - /etc/skybridge/zenoh/xpc.json5
       - --connect
       - tcp/router:7447
     secrets:
-      - source: zenoh-agent
-        target: /etc/skybridge/zenoh/agent.json5
+      - source: zenoh-xpc
+        target: /etc/skybridge/zenoh/xpc.json5
     ports:
       - "127.0.0.1:${SKYBRIDGE_XPC_PORT:-49009}:49009/udp"
     depends_on:
@@ -338,7 +339,7 @@ services:
         - --timeout
         - "5"
         - --zenoh-config
-        - /etc/skybridge/zenoh/agent.json5
+        - /etc/skybridge/zenoh/xpc.json5
         - --connect
         - tcp/router:7447
 
@@ -350,5 +351,9 @@ secrets:
     file: ${SKYBRIDGE_ZENOH_DIR:-./zenoh}/agent.json5
   zenoh-recorder:
     file: ${SKYBRIDGE_ZENOH_DIR:-./zenoh}/recorder.json5
+  zenoh-mavlink:
+    file: ${SKYBRIDGE_ZENOH_DIR:-./zenoh}/mavlink.json5
+  zenoh-xpc:
+    file: ${SKYBRIDGE_ZENOH_DIR:-./zenoh}/xpc.json5
   mavlink-signing-key:
     file: ${SKYBRIDGE_MAVLINK_KEY:-./secrets/mavlink-signing.key}

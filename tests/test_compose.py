@@ -154,7 +154,7 @@ def test_every_service_but_the_router_runs_a_skybridge_command_line(model):
     for name, service in clients(model).items():
         args = parse(service["command"])
         for command in bus_commands(args):
-            assert command.zenoh_config.startswith("/etc/skybridge/zenoh/"), name
+            assert str(command.zenoh_config).startswith("/etc/skybridge/zenoh/"), name
             assert command.connect == ["tcp/router:7447"], name
 
 
@@ -206,20 +206,20 @@ def test_the_recorder_may_finish_its_file_and_signals_reach_every_process(model)
 def test_each_service_runs_as_its_own_zenoh_identity_with_its_file_mounted(model):
     identities = {}
     for name, service in clients(model).items():
-        (identity,) = {c.zenoh_config for c in bus_commands(parse(service["command"]))}
+        (identity,) = {str(c.zenoh_config) for c in bus_commands(parse(service["command"]))}
         mounted = {secret["target"] for secret in service["secrets"]}
         assert identity in mounted, name
         identities[name] = Path(identity).stem
-    # The adapters that move the aircraft (XPC's CTRL / POSI / SIMU, MAVLink's targets and
-    # pause) are the agent identity, the only one the ACL lets do so; the recorder reads.
+    # The adapters have identities of their own, with only the rights their protocols need
+    # (docs/security.md); only the agent steps and resets; the recorder reads.
     assert identities == {
         "bridge": "bridge",
         "bridge-drone": "bridge",
         "bridge-swarm": "bridge",
         "agent": "agent",
         "recorder": "recorder",
-        "mavlink": "agent",
-        "xpc": "agent",
+        "mavlink": "mavlink",
+        "xpc": "xpc",
     }
 
 

@@ -249,7 +249,7 @@ def test_a_wrong_password_is_refused(secured_router, tmp_path):
 def test_peers_with_a_dictionary_would_bypass_the_acl(secured_router):
     """Why the identity configs are clients: a peer that also verifies credentials accepts a
     direct link from any identity, and what comes over it never meets the router's ACL."""
-    listen = free_endpoint()
+    listen, key = free_endpoint(), "skybridge/c172/guarded/0/ctrl"
     base = session_config("peer", [secured_router], [listen], ZENOH_CONFIGS / "agent.json5")
     base.insert_json5(
         "transport/auth/usrpwd/dictionary_file", f'"{ZENOH_CONFIGS / "credentials.txt"}"'
@@ -258,7 +258,7 @@ def test_peers_with_a_dictionary_would_bypass_the_acl(secured_router):
     with contextlib.ExitStack() as stack:
         agent_peer = zenoh.open(base)
         stack.callback(agent_peer.close)
-        agent_peer.declare_subscriber("skybridge/**", lambda s: received.put(s.payload.to_bytes()))
+        agent_peer.declare_subscriber(key, lambda s: received.put(s.payload.to_bytes()))
         recorder_peer = open_session(
             "peer", [listen], [], config_file=ZENOH_CONFIGS / "recorder.json5"
         )
@@ -266,7 +266,7 @@ def test_peers_with_a_dictionary_would_bypass_the_acl(secured_router):
         assert wait_until(lambda: list(recorder_peer.info.peers_zid()), timeout=10.0)
 
         def put_arrives() -> bool:  # until the subscriber's declaration has reached the peer
-            recorder_peer.put("skybridge/c172/guarded/0/ctrl", b"direct")
+            recorder_peer.put(key, b"direct")
             return not received.empty()
 
         assert wait_until(put_arrives, timeout=10.0, interval=0.1)
