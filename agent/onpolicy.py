@@ -10,6 +10,11 @@ ignores its action and returns the reset observation with reward 0. So:
   termination cuts the return (``r + gamma * V(s') * (1 - terminated)``).
 * The reset steps are not transitions of the policy: they are masked out of every loss
   (``Rollout.valid``).
+* A step cut by a lost bridge (``info["bridge_restarted"]``, :class:`bridge.client.RemoteVectorEnv`
+  with ``wait=True``) is not a transition either: no action reached a sim, so it is masked out
+  like a reset step, and the episode is truncated at the last step the bridge answered (that
+  step bootstraps from ``V`` of the observation it returned, as at a time limit). The cut
+  episode is left out of the episode statistics; the next step is its reset step.
 * With ``complete_episodes`` (REINFORCE), the steps of episodes still running when the rollout
   ends are masked out too, so with ``gae_lambda = 1`` every advantage is a Monte-Carlo return
   minus the baseline, bootstrapped only where the time limit truncated the episode.
@@ -254,11 +259,15 @@ class RolloutCollector:
             valid_buf[t] = ~self.resetting
             raw_obs, reward, terminated, truncated, infos = self.envs.step(self.to_env(act_buf[t]))
             done = terminated | truncated
+            cut = info_flags(infos, "bridge_restarted", n)
+            valid_buf[t] &= ~cut
+            if t > 0:
+                done_buf[t - 1] = np.maximum(done_buf[t - 1], cut)
             shaped = (
                 reward if self.shaping is None else reward + self.shaping(self.obs, raw_obs, infos)
             )
             reward_buf[t], terminated_buf[t], done_buf[t] = shaped, terminated, done
-            self._track(reward, done, terminated, infos, stats)
+            self._track(reward, done, terminated, infos, stats, cut)
             self.resetting = done
             self.obs = raw_obs
             obs = next_obs_buf[t] = self.normalizer(raw_obs)
@@ -300,12 +309,13 @@ class RolloutCollector:
         terminated: np.ndarray,
         infos: dict[str, Any],
         stats: EpisodeStats,
+        cut: np.ndarray,
     ) -> None:
         n = len(done)
         in_band = info_flags(infos, "in_band", n)
         reports_success = "is_success" in infos
         success = info_flags(infos, "is_success", n)
-        live = ~self.resetting
+        live = ~self.resetting & ~cut
         self._return += np.where(live, reward, 0.0)
         self._length += live
         self._in_band += live & in_band

@@ -16,6 +16,16 @@ Writes into the run folder (default ``runs/train-<algo>-<time>``):
 
 Each update's figures are published on the bus as ``TrainingMetrics`` on
 ``<prefix>/agent/<name>/metrics``.
+
+Over the bus (``--remote``) a bridge that dies (even by kill -9) is noticed within a second:
+the trainer prints ``bridge B lost in update U (global step G); waiting for it to come back``
+and waits until a bridge of the same name (``skybridge bridge --name B``) is back, then
+carries on. The step count stays exact: every vector step counts ``--num-envs`` steps once,
+the step cut by the loss included, and no step is repeated, so the run ends at the same
+``--steps`` as without the loss. The cut step is no transition (no action reached a sim): it
+is masked out of the losses like an autoreset step, the cut episodes are truncated at the
+last step their bridge answered and left out of the episode figures, and the next step
+starts new episodes on the bridge that came back (see :mod:`agent.onpolicy`).
 """
 
 from __future__ import annotations
@@ -26,6 +36,7 @@ import dataclasses
 import json
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -156,9 +167,12 @@ def build_maddpg(args: argparse.Namespace) -> maddpg.MADDPG:
 
 
 def build(
-    args: argparse.Namespace, stack: contextlib.ExitStack
+    args: argparse.Namespace,
+    stack: contextlib.ExitStack,
+    on_wait: Callable[[str, bool], None] | None = None,
 ) -> tuple[Trainer | maddpg.MADDPG, Any]:
-    """The trainer (new or resumed) and the open bus session; sets ``args.steps`` if unset."""
+    """The trainer (new or resumed) and the open bus session; sets ``args.steps`` if unset.
+    ``on_wait`` hears of a lost bridge and of its return (``RemoteVectorEnv``'s)."""
     if args.algo == "maddpg":
         args.steps = 1_000_000 if args.steps is None else args.steps
         trainer = build_maddpg(args)
@@ -188,7 +202,12 @@ def build(
         num_envs = config.num_envs
     if args.remote:
         envs = RemoteVectorEnv(
-            agent_sim.name, num_envs, session=session, prefix=args.prefix, wait=True
+            agent_sim.name,
+            num_envs,
+            session=session,
+            prefix=args.prefix,
+            wait=True,
+            on_wait=on_wait,
         )
     else:
         envs = agent_sim.make_envs(variant, num_envs)
@@ -219,9 +238,19 @@ def run(args: argparse.Namespace) -> int:
         return 2
     args.run_dir = args.run_dir or Path("runs") / time.strftime(f"train-{args.algo}-%Y%m%d-%H%M%S")
     torch.set_num_threads(1)  # small networks: threads only contend with the sims
+
+    def report_bridge(bridge: str, back: bool) -> None:  # called while training, once built
+        if back:
+            console.print(f"bridge {bridge} is back; carrying on")
+        else:
+            console.print(
+                f"bridge {bridge} lost in update {trainer.updates + 1} "
+                f"(global step {trainer.global_step:,}); waiting for it to come back"
+            )
+
     with contextlib.ExitStack() as stack:
         try:
-            trainer, session = build(args, stack)
+            trainer, session = build(args, stack, report_bridge)
         except ValueError as exc:
             console.print(f"[red]error:[/red] {exc}")
             return 2

@@ -12,14 +12,15 @@ seeds and actions it returns the same bits as the local vector env.
 A bridge that disappears (its process killed) is noticed through liveliness, within
 milliseconds on one host: the call in flight, or the next one, raises :class:`BridgeLost`. With
 ``wait=True`` a vector env instead waits for a bridge of the same name to come back and carries
-on: the lost instances report ``truncated`` (``info["bridge_restarted"]``) and autoreset.
+on: the lost instances report ``truncated`` (``info["bridge_restarted"]``) and autoreset. Its
+``on_wait`` callback hears of the loss as soon as it is noticed, and of the return.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -124,6 +125,7 @@ class Bus:
         self._owns_session = session is None
         self.session = session if session is not None else open_session(connect=connect)
         self._alive: set[str] = set()
+        self._arrivals: dict[str, int] = {}  # how often each name's token has appeared
         self._queriers: dict[str, zenoh.Querier] = {}  # declared once per key: cheaper gets
         self._changed = threading.Condition()
         self._tokens = self.session.liveliness().declare_subscriber(
@@ -134,6 +136,8 @@ class Bus:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
         with self._changed:
             if sample.kind == zenoh.SampleKind.PUT:
+                if name not in self._alive:
+                    self._arrivals[name] = self._arrivals.get(name, 0) + 1
                 self._alive.add(name)
             else:
                 self._alive.discard(name)
@@ -145,6 +149,11 @@ class Bus:
     def alive(self) -> set[str]:
         with self._changed:
             return set(self._alive)
+
+    def arrivals(self, bridge: str) -> int:
+        """How many times ``bridge`` has appeared: a change means it restarted in between."""
+        with self._changed:
+            return self._arrivals.get(bridge, 0)
 
     def wait_for(self, predicate: Any, timeout: float | None) -> bool:
         """Wait until ``predicate(alive_names)`` holds; False on timeout."""
@@ -410,6 +419,8 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
         bridges: use only these bridges (all of them must be found).
         wait: on a lost bridge, wait for it to come back instead of raising :class:`BridgeLost`.
         wait_timeout: how long ``wait`` waits, in seconds (``None``: for ever).
+        on_wait: called with ``(bridge, False)`` when ``wait`` starts waiting for a lost bridge,
+            and with ``(bridge, True)`` when it is back.
         timeout: seconds to wait for a reply.
         discover_timeout: seconds to wait for the bridges to appear.
         session: an open Zenoh session to use instead of opening one.
@@ -429,6 +440,7 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
         timeout: float = 10.0,
         discover_timeout: float = 5.0,
         session: zenoh.Session | None = None,
+        on_wait: Callable[[str, bool], None] | None = None,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -441,6 +453,8 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
             self.bus.close()
             raise
         self.num_envs, self.wait, self.wait_timeout = num_envs, wait, wait_timeout
+        self.on_wait = on_wait
+        self._arrivals = {bridge: self.bus.arrivals(bridge) for bridge in self.bridges}
         self.single_observation_space = box(self._infos[0].observation_space)
         self.single_action_space = box(self._infos[0].action_space)
         self.observation_space = gym.vector.utils.batch_space(
@@ -526,6 +540,7 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
             )
             for bridge, idx, rows in self._plan
         ]
+        self._arrivals = {bridge: self.bus.arrivals(bridge) for bridge in self.bridges}
         replies = self._with_wait(lambda: self.bus.query_all(calls, ResetReply))
         obs = self._stack([r.observations for r in replies])
         infos: dict[str, Any] = {}
@@ -587,7 +602,16 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
 
     def _step_replies(self, calls: list[tuple[str, str, Message]]) -> list[StepReply | None]:
         """The step replies in plan order; ``None`` for a bridge that was lost and came back."""
-        results = self.bus.query_all(calls, StepReply, return_exceptions=True)
+        # A bridge that left and came back since the last call lost its episodes all the same.
+        restarted = {b for b, _, _ in calls if self.bus.arrivals(b) != self._arrivals[b]}
+        answers = iter(
+            self.bus.query_all(
+                [call for call in calls if call[0] not in restarted],
+                StepReply,
+                return_exceptions=True,
+            )
+        )
+        results = [BridgeLost(b) if b in restarted else next(answers) for b, _, _ in calls]
         for result in results:
             if isinstance(result, Exception) and not (self.wait and isinstance(result, BridgeLost)):
                 raise result
@@ -610,11 +634,16 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
                 self._wait_back(lost.bridge)
 
     def _wait_back(self, bridge: str) -> None:
+        if self.on_wait is not None:
+            self.on_wait(bridge, False)
         if not self.bus.wait_for(lambda alive: bridge in alive, self.wait_timeout):
             raise BridgeLost(bridge)
         needed = max(idx[-1] for b, idx, _ in self._plan if b == bridge) + 1
         if self.bus.info(bridge).count < needed:
             raise RuntimeError(f"bridge {bridge} came back with fewer than {needed} instances")
+        self._arrivals[bridge] = self.bus.arrivals(bridge)
+        if self.on_wait is not None:
+            self.on_wait(bridge, True)
 
     def _stack(self, parts: list[list[Any]]) -> np.ndarray:
         return np.asarray(
