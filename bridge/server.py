@@ -241,10 +241,10 @@ class Bridge:
     def _answer(self, key: str, payload: bytes | None) -> Any:
         """:meth:`handle`, leaving the query's publications in the outbox."""
         parts = key[len(self.keys.base) + 1 :].split("/")
-        if len(parts) == 1 and parts[0] == "info":
-            return self.info()
-        if len(parts) == 1 and parts[0] == "agents" and self.agents is not None:
-            return self.agents_info()
+        if len(parts) == 1 and (parts[0] == "info" or (parts[0] == "agents" and self.agents)):
+            if payload:
+                raise ProtocolError("invalid", f"{parts[0]} takes no payload")
+            return self.info() if parts[0] == "info" else self.agents_info()
         if len(parts) == 1 and parts[0] in REQUESTS:
             verb, single = parts[0], None
         elif len(parts) == 2 and parts[0].isdigit() and parts[1] in REQUESTS:
