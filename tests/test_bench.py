@@ -81,3 +81,14 @@ def test_scaleout_bench_trains_on_one_two_and_three_bridges():
     out = bench("scaleout.py", "--envs", "6", "--rounds", "1", "--updates", "1", "--port", port)
     assert "x one bridge" in out
     assert [line.split()[0] for line in out.splitlines()[-3:]] == ["1", "2", "3"]
+
+
+def test_soak_bench_steps_every_client_and_samples_every_process():
+    # A few seconds are no verdict on memory growth (the full soak's 3 minutes are): the short
+    # form checks that every process is sampled, every client steps and nothing fails.
+    out = bench("soak.py", "--duration", "12", "--warmup", "6", "--bridges", "2", "--count",
+                "2", "--max-growth", "1.0", "--router", free_endpoint())  # fmt: skip
+    assert "errors: none" in out
+    for name in ("bridge soak-0", "bridge soak-1", "client soak-0", "client soak-1"):
+        assert name in out
+    assert "largest RSS growth after warm-up (peak / warm)" in out
