@@ -94,7 +94,8 @@ def main() -> int:
                 args.router,
             ]
             bridges[name] = subprocess.Popen(command, stdout=subprocess.DEVNULL)
-            stack.callback(stop, bridges[name])
+            stack.callback(bridges[name].wait, 10)
+            stack.callback(bridges[name].terminate)
         # Clients start when every bridge is up, so the clock measures stepping only.
         probe = RemoteVectorEnv(
             "c172", args.bridges, connect=[args.router], bridges=names, discover_timeout=120
@@ -164,16 +165,6 @@ def main() -> int:
     )
     print("errors: " + ("; ".join(errors) if errors else "none"))
     return 1 if errors or worst > args.max_growth else 0
-
-
-def stop(process: subprocess.Popen) -> None:
-    if process.poll() is None:
-        process.terminate()
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
 
 
 if __name__ == "__main__":

@@ -25,12 +25,9 @@ from bridge.client import RemoteVectorEnv
 from bridge.protocol import Keys, State, decode
 from bridge.session import open_session
 from tests.bus import start_bridge_process, stop, wait_until
+from tests.test_agent_service import skybridge
 
 TRAIN_FAST = ["--set", "n_steps=16", "--set", "minibatch_size=16", "--set", "epochs=1"]
-
-
-def skybridge(*args: str) -> list[str]:
-    return [sys.executable, "-m", "sim.cli", *args]
 
 
 class Lines:
@@ -272,3 +269,45 @@ def test_a_step_cut_by_a_lost_bridge_is_masked_and_its_episodes_are_not_counted(
     assert valid[:, :2].tolist() == [[True, True]] * 3 + [[False, False]] * 2 + [[True, True]] * 3
     assert valid[:, 2:].all()  # cut-b carried on untouched
     assert stats.summary()["episodes"] == 0  # the cut episodes are no finished episodes
+
+
+WRITE_FOREVER = """
+import sys, torch
+from agent.policy import atomic_save
+from agent.trainer import CHECKPOINT_FORMAT
+weights = torch.randn(8_000_000)  # 32 MB: nearly all the time goes into writing
+for written in range(1_000_000):
+    atomic_save({"format": CHECKPOINT_FORMAT, "written": written, "weights": weights}, sys.argv[1])
+    print(written, flush=True)
+"""
+
+
+def test_a_checkpoint_write_killed_at_random_moments_leaves_a_file_that_loads(tmp_path):
+    seed = 2026_12_15
+    rng = np.random.default_rng(seed)
+    path = tmp_path / "checkpoint.pt"
+    mid_write = 0
+    for kill in range(3):
+        writer = subprocess.Popen(
+            [sys.executable, "-c", WRITE_FOREVER, str(path)],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            assert writer.stdout.readline().strip() == "0"  # one whole file is on disk
+            time.sleep(float(rng.uniform(0.0, 0.5)))
+            writer.kill()
+            assert writer.wait(timeout=10) == -signal.SIGKILL
+            acknowledged = int([0, *writer.stdout.read().split()][-1])  # the last one printed
+        finally:
+            stop(writer)
+        torn = list(tmp_path.glob(".checkpoint.pt.*"))
+        mid_write += bool(torn)
+        for leftover in torn:
+            leftover.unlink()
+        state = load_checkpoint(path)  # the old file or the new one, whole
+        assert state["weights"].shape == (8_000_000,), (kill, seed)
+        # Nothing acknowledged is lost: the last file reported written, or the next one.
+        assert state["written"] in (acknowledged, acknowledged + 1), (kill, seed)
+    print(f"\n3 kills of a checkpoint writer (seed {seed}): {mid_write} during a write")
+    assert mid_write >= 1, seed  # the kills did land inside writes
