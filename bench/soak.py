@@ -37,13 +37,15 @@ def rss_kib(pid: int) -> int:
     raise RuntimeError(f"process {pid} has no VmRSS")
 
 
-def step_continuously(router: str, bridge: str, count: int, until: float, results) -> None:
+def step_continuously(
+    router: str, bridge: str, count: int, seed: int, until: float, results
+) -> None:
     """A client process: step every instance of ``bridge`` until the wall clock ``until``."""
     try:
         envs = RemoteVectorEnv(
             "c172", count, connect=[router], bridges=[bridge], discover_timeout=60
         )
-        rng = np.random.default_rng(abs(hash(bridge)) % 2**32)
+        rng = np.random.default_rng(seed)
         steps = 0
         try:
             envs.reset(seed=0)
@@ -103,10 +105,10 @@ def main() -> int:
         probe.close()
         started = time.time()
         clients = {}
-        for name in names:
+        for seed, name in enumerate(names):
             clients[name] = context.Process(
                 target=step_continuously,
-                args=(args.router, name, args.count, started + args.duration, results),
+                args=(args.router, name, args.count, seed, started + args.duration, results),
             )
             clients[name].start()
             stack.callback(clients[name].join, 30)
