@@ -107,7 +107,7 @@ def check_ground_station_and_xpc(clients: Clients) -> None:
     assert heartbeats[-1].type == mav.MAV_TYPE_FIXED_WING
     position = clients.received["GLOBAL_POSITION_INT"][-1]
     assert 5000 < position.alt / 1000 / M_PER_FT < 7000  # mm above sea level, around 6000 ft
-    (reply, *_) = clients.posi
+    reply = clients.posi[-1]  # the first may come before the autopilot's first reset
     assert len(reply) == 34
     assert reply[:4] == b"POSI"
     altitude_m = struct.unpack_from("<fff", reply, 6)[2]
