@@ -29,6 +29,9 @@ bench: $(STAMP)
 	$(BIN)/python bench/recorder.py
 	$(BIN)/python bench/train_c172.py
 	$(BIN)/python bench/swarm.py
+	$(BIN)/python bench/drone.py
+	$(BIN)/python bench/scaleout.py
+	$(BIN)/python bench/soak.py
 
 # The shipped policy: PPO, seed 0, behind the reference governor, on three target steps in
 # four-minute episodes from the seed task's start (deterministic: the same command writes the

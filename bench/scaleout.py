@@ -24,6 +24,7 @@ import subprocess
 import time
 from contextlib import ExitStack
 
+import numpy as np
 import torch
 from hosts import simulated_hosts
 
@@ -59,6 +60,29 @@ def train_rate(trainer: Trainer, updates: int) -> float:
     return (trainer.global_step - start_step) / (time.perf_counter() - start)
 
 
+def step_rate(envs: RemoteVectorEnv, steps: int) -> float:
+    """Env steps per second of ``steps`` vector steps at cruise, no learning in between."""
+    actions = np.tile(np.array([0.0, 0.0, 0.0, 0.6], dtype=np.float32), (envs.num_envs, 1))
+    start = time.perf_counter()
+    for _ in range(steps):
+        envs.step(actions)
+    return steps * envs.num_envs / (time.perf_counter() - start)
+
+
+def print_rates(title: str, rates: dict[int, list[float]], num_envs: int) -> None:
+    """A table of the medians, and of the per-round ratios to one bridge."""
+    print(title)
+    print(
+        f"{'bridges':>8} {'per bridge':>10} {'steps/s (median)':>17} {'x one bridge':>13}  rounds"
+    )
+    for k, rounds in rates.items():
+        ratio = statistics.median(r / b for r, b in zip(rounds, rates[1], strict=True))
+        each = " ".join(f"{r:,.0f}" for r in rounds)
+        print(
+            f"{k:>8} {num_envs // k:>10} {statistics.median(rounds):>17,.0f} {ratio:>13.2f}  {each}"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -82,9 +106,9 @@ def main() -> None:
                 bridge = subprocess.Popen(command, stderr=subprocess.DEVNULL)
                 stack.callback(bridge.wait, 10)
                 stack.callback(bridge.terminate)
-        trainers = {}
+        trainers, remotes = {}, {}
         for k in CONFIGURATIONS:
-            envs = RemoteVectorEnv(
+            envs = remotes[k] = RemoteVectorEnv(
                 "c172",
                 args.envs,
                 connect=[f"tcp/127.0.0.1:{args.port}"],
@@ -94,10 +118,14 @@ def main() -> None:
             stack.callback(envs.close)
             trainers[k] = service_trainer(envs, args.envs)
             train_rate(trainers[k], 1)  # warm up: the first resets, torch's first passes
-        rates: dict[int, list[float]] = {k: [] for k in CONFIGURATIONS}
+        training: dict[int, list[float]] = {k: [] for k in CONFIGURATIONS}
+        stepping: dict[int, list[float]] = {k: [] for k in CONFIGURATIONS}
         for _ in range(args.rounds):
             for k in CONFIGURATIONS:
-                rates[k].append(train_rate(trainers[k], args.updates))
+                training[k].append(train_rate(trainers[k], args.updates))
+        for _ in range(args.rounds):  # after the training rounds, which these steps would upset
+            for k in CONFIGURATIONS:
+                stepping[k].append(step_rate(remotes[k], trainers[k].config.n_steps))
     batch = trainers[1].config.batch_size
     print(
         f"scale-out: PPO (the agent service's C172 trainer, torch on 1 thread) on one lockstep "
@@ -105,16 +133,8 @@ def main() -> None:
         f"one router, {os.cpu_count()} cores; {args.rounds} alternating rounds x "
         f"{args.updates} updates x {batch} env steps"
     )
-    print(
-        f"{'bridges':>8} {'per bridge':>10} {'steps/s (median)':>17} {'x one bridge':>13}  rounds"
-    )
-    for k in CONFIGURATIONS:
-        ratio = statistics.median(r / b for r, b in zip(rates[k], rates[1], strict=True))
-        each = " ".join(f"{r:,.0f}" for r in rates[k])
-        print(
-            f"{k:>8} {args.envs // k:>10} {statistics.median(rates[k]):>17,.0f} "
-            f"{ratio:>13.2f}  {each}"
-        )
+    print_rates("training (rollouts and updates):", training, args.envs)
+    print_rates("stepping alone (a rollout's vector steps, no learning):", stepping, args.envs)
 
 
 if __name__ == "__main__":
