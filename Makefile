@@ -8,8 +8,10 @@ STAMP := $(VENV)/.installed
 
 # The Quickstart: the whole stack (`skybridge up`) for the four-minute mission at 4x real
 # time, about a minute of wall clock; then everything stops in order.
+# The stack flies the mission, then the shipped policy and the PID baseline fly the scenarios.
 demo: $(STAMP)
 	$(BIN)/skybridge up --duration 240 --speed 4
+	$(BIN)/skybridge agent eval --policy agent/policies/c172.pt --episodes 5
 
 test: $(STAMP) lint
 	$(BIN)/python -m pytest
