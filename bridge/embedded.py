@@ -14,16 +14,20 @@ from bridge.server import Bridge
 from bridge.session import open_session
 from bridge.sims import parse_sim
 
+ADDRESS_IN_USE = "Address already in use"  # the OS's words, in Zenoh's error for a taken port
+
 
 @contextlib.contextmanager
 def embedded_router(router: str = DEFAULT_ROUTER_ENDPOINT) -> Iterator[zenoh.Session | None]:
     """Run a router listening on ``router`` for as long as the context lasts, or, if the
     endpoint is taken, assume a router is there to join. Yields the router's session, or
-    ``None`` when it joins one."""
+    ``None`` when it joins one; a malformed endpoint raises ``ValueError``."""
     try:
         router_session = open_session("router", connect=[], listen=[router])
-    except ValueError:  # the endpoint is taken: assume a router is there and join it
-        yield None
+    except ValueError as exc:
+        if ADDRESS_IN_USE not in str(exc):
+            raise
+        yield None  # the endpoint is taken: assume a router is there and join it
         return
     try:
         yield router_session

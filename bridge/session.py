@@ -26,13 +26,16 @@ from bridge.protocol import DEFAULT_ROUTER_ENDPOINT
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 MODES = ("peer", "client", "router")
 DICTIONARY_FILE = "transport/auth/usrpwd/dictionary_file"
-# Zenoh's errors end with the Rust source line that raised them: noise for a user.
-_RUST_LOCATION = re.compile(r"\s+at \S+\.rs:\d+\.?$")
+# Zenoh's errors name the Rust source line that raised them, and a config value's error comes
+# wrapped in the JSON5 parser's debug output: noise for a user.
+_RUST_LOCATION = re.compile(r"\s+at \S+\.rs:\d+\.?")
+_JSON5_ERROR = re.compile(r'^Json5Err\(Message \{ msg: "(.*)", location: .*\}\)$', re.DOTALL)
 
 
 def zenoh_reason(exc: Exception) -> str:
-    """Zenoh's error message without the Rust source location it ends with."""
-    return _RUST_LOCATION.sub("", str(exc).strip())
+    """Zenoh's error message without the Rust source location and the parser's wrapping."""
+    reason = _RUST_LOCATION.sub("", str(exc).strip())
+    return _JSON5_ERROR.sub(r"\1", reason)
 
 
 def load_config_file(path: str | Path) -> zenoh.Config:

@@ -235,3 +235,12 @@ def test_a_taken_port_is_a_clear_error_and_what_started_stops(tmp_path, capsys, 
     before = ("mavlink", "recorder", "bridge", "router") if adapter == "xpc" else STOP_ORDER[3:]
     assert stop_lines(printed.out) == list(before)  # what started before it, stopped in order
     inspect_recording(tmp_path / "flight.mcap")  # finished, though nothing flew
+
+
+def test_a_malformed_router_endpoint_is_the_routers_error_not_a_join(tmp_path, capsys):
+    assert main(["up", "--out", str(tmp_path), "--router", "garbage"]) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert "error: router: cannot open a Zenoh router session" in err
+    assert "Endpoints must be of the form <protocol>/<address>[?<metadata>]: garbage" in err
+    assert ".rs:" not in err  # no Rust source locations, no parser debug output
+    assert "Json5Err" not in err
