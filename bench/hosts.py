@@ -130,6 +130,7 @@ def simulated_hosts(count: int, loopback: bool = False) -> Iterator[Hosts]:
                 _ip("-n", namespace, "addr", "add", f"{subnet}.2/24", "dev", inside)
                 _ip("-n", namespace, "link", "set", inside, "up")
                 _ip("-n", namespace, "link", "set", "lo", "up")
+                _ip("netns", "exec", namespace, "true")  # processes can run inside it
     except OSError as exc:
         _remove(created)
         created = Hosts([], isolated=False, reason=str(exc))
