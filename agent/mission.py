@@ -4,8 +4,8 @@ station would put them.
 :class:`MissionFlight` flies it with an :class:`agent.fly.Autopilot` on a lockstep bridge: at
 each waypoint's simulated time it puts the waypoint's ``AgentTarget`` on the autopilot's
 ``target`` key (the autopilot forwards it to the bridge, so the bridge's telemetry and events
-follow it), keeps one :class:`sim.flight.FlightLog` per episode, and summarises and plots the
-last one.
+follow it), keeps the :class:`sim.flight.FlightLog` of the episode flying (only that one: a
+flight without ``--duration`` runs for hours), and summarises and plots it.
 """
 
 from __future__ import annotations
@@ -66,7 +66,8 @@ class MissionFlight:
         self.max_steps = None if duration_s is None else round(duration_s * self.hz)
         self.episode_s = MISSION_S if duration_s is None else duration_s
         self.due = {round(w.time_s * self.hz): w for w in MISSION if w.time_s < self.episode_s}
-        self.logs: list[FlightLog] = []
+        self.log: FlightLog | None = None  # the current (or last) episode's
+        self.episodes = 0
         self.steps = 0
         self.targets_put = 0
 
@@ -87,8 +88,9 @@ class MissionFlight:
     ) -> None:
         step = self.autopilot.step  # steps into the current episode
         if step == 1:
-            self.logs.append(FlightLog(agent_hz=self.hz))
-        self.logs[-1].record(obs, action, reward, terminated, truncated, info)
+            self.log = FlightLog(agent_hz=self.hz)
+            self.episodes += 1
+        self.log.record(obs, action, reward, terminated, truncated, info)
         self.steps += 1
         waypoint = self.due.get(step)
         if waypoint is None or terminated or truncated:
@@ -103,7 +105,7 @@ class MissionFlight:
     @property
     def target(self) -> tuple[float, float] | None:
         """The (heading deg, altitude ft) target of the last step flown, if any."""
-        targets = self.logs[-1].targets if self.logs else []
+        targets = self.log.targets if self.log is not None else []
         return targets[-1] if targets else None
 
     def next_waypoint(self) -> Waypoint | None:
@@ -115,15 +117,15 @@ class MissionFlight:
         """The figures of the last episode flown (:func:`sim.flight.summarize`; an episode cut
         short by a stop has outcome ``stopped``), with the steps, episodes and targets put over
         the whole flight; ``{}`` before the first step."""
-        if not self.logs or not self.logs[-1].rewards:
+        if self.log is None or not self.log.rewards:
             return {}
-        summary: dict[str, Any] = summarize(self.logs[-1])
+        summary: dict[str, Any] = summarize(self.log)
         summary["outcome"] = summary["outcome"] or "stopped"
-        summary.update(steps=self.steps, episodes=len(self.logs), targets_put=self.targets_put)
+        summary.update(steps=self.steps, episodes=self.episodes, targets_put=self.targets_put)
         return summary
 
     def plot(self, path: Path, title: str) -> Path | None:
         """Plot the last episode flown into ``path`` (None before the first step)."""
-        if not self.logs or not self.logs[-1].rewards:
+        if self.log is None or not self.log.rewards:
             return None
-        return plot_flight(self.logs[-1], path, title=title)
+        return plot_flight(self.log, path, title=title)
