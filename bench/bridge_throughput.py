@@ -15,23 +15,16 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import subprocess
-import sys
 import time
 from contextlib import ExitStack
 
 import gymnasium as gym
 import numpy as np
+from hosts import start_bridge
 
 import sim
 from bridge.client import RemoteVectorEnv
 from bridge.session import open_session
-
-
-def start_bridge(router: str, name: str, count: int) -> subprocess.Popen:
-    command = [sys.executable, "-m", "sim.cli", "bridge", "--count", str(count), "--name", name]
-    command += ["--connect", router]
-    return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def run(

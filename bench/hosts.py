@@ -5,6 +5,8 @@ network interface, as bridges on other machines do.
 Making namespaces needs root (CAP_NET_ADMIN) and iproute2's ``ip``. Without them,
 :func:`simulated_hosts` falls back to processes on loopback and says why in ``reason``.
 
+:func:`start_bridge` starts a bridge process on this machine, for every bench.
+
 Host ``k`` (1-based) of a run gets the subnet ``10.<octet>.<k>.0/24``: its end of the veth is
 ``.2``, the machine's end ``.1``, where the router listens for it. A host reaches only the
 router's address on its own link; the machine's namespace (the trainer) reaches every host.
@@ -19,6 +21,23 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+
+
+def bridge_command(router: str, name: str, count: int, *extra: str) -> list[str]:
+    """``skybridge bridge`` hosting ``count`` instances as ``name``, joined to ``router``
+    (``extra``: more options, e.g. ``--sim``)."""
+    command = [sys.executable, "-m", "sim.cli", "bridge", "--name", name, "--count", str(count)]
+    return [*command, "--connect", router, *extra]
+
+
+def start_bridge(
+    router: str, name: str, count: int, *extra: str, stderr: int | None = subprocess.DEVNULL
+) -> subprocess.Popen:
+    """:func:`bridge_command` as a process on this machine, its output discarded (``stderr``
+    None: shown)."""
+    return subprocess.Popen(
+        bridge_command(router, name, count, *extra), stdout=subprocess.DEVNULL, stderr=stderr
+    )
 
 
 @dataclass(frozen=True)
@@ -37,22 +56,9 @@ class Host:
     def bridge_command(self, router_port: int, name: str, count: int, *extra: str) -> list[str]:
         """``skybridge bridge`` on this host: it listens on its own address and joins the
         router through its link."""
-        return [
-            *self.command_prefix,
-            sys.executable,
-            "-m",
-            "sim.cli",
-            "bridge",
-            "--name",
-            name,
-            "--count",
-            str(count),
-            "--connect",
-            f"tcp/{self.router_address}:{router_port}",
-            "--listen",
-            f"tcp/{self.address}:0",
-            *extra,
-        ]
+        router, listen = f"tcp/{self.router_address}:{router_port}", f"tcp/{self.address}:0"
+        command = bridge_command(router, name, count, "--listen", listen, *extra)
+        return [*self.command_prefix, *command]
 
 
 @dataclass

@@ -37,6 +37,7 @@ from contextlib import ExitStack
 from pathlib import Path
 
 import torch
+from hosts import start_bridge
 
 from agent.sims import C172_OBSERVATION_BOUNDS, c172_progress
 from agent.trainer import Trainer, make_config
@@ -115,12 +116,6 @@ def rate_run(router: str, rate: float, seconds: float, folder: Path) -> dict[str
     }
     path.unlink()
     return result
-
-
-def start_bridge(router: str, name: str, count: int) -> subprocess.Popen:
-    command = [sys.executable, "-m", "sim.cli", "bridge", "--sim", "c172:hold"]
-    command += ["--count", str(count), "--name", name, "--connect", router]
-    return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 class RecordProcess:
@@ -241,7 +236,7 @@ def main() -> None:
                 f"{r['dropped']:>8} {r['lost']:>6} {r['drain_s']:>8.2f}  "
                 f"{r['mb']:.1f} MB ({r['bytes']} B per message, {r['on_disk']} on disk)"
             )
-        bridge = start_bridge(args.router, "bench-rec", args.envs)
+        bridge = start_bridge(args.router, "bench-rec", args.envs, "--sim", "c172:hold")
         stack.callback(bridge.wait, 10)
         stack.callback(bridge.terminate)
         t = training_run(args.router, args.envs, args.rounds, args.updates, folder)

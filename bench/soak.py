@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing
-import subprocess
 import sys
 import time
 from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
+from hosts import start_bridge
 
 from bridge.client import RemoteVectorEnv
 from bridge.session import open_session
@@ -83,19 +83,7 @@ def main() -> int:
         stack.callback(router.close)
         bridges = {}
         for name in names:
-            command = [
-                sys.executable,
-                "-m",
-                "sim.cli",
-                "bridge",
-                "--count",
-                str(args.count),
-                "--name",
-                name,
-                "--connect",
-                args.router,
-            ]
-            bridges[name] = subprocess.Popen(command, stdout=subprocess.DEVNULL)
+            bridges[name] = start_bridge(args.router, name, args.count, stderr=None)
             stack.callback(bridges[name].wait, 10)
             stack.callback(bridges[name].terminate)
         # Clients start when every bridge is up, so the clock measures stepping only.

@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -33,6 +31,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from hosts import start_bridge
 from rich.console import Console
 from rich.table import Table
 
@@ -200,24 +199,7 @@ def two_bridges():
         router = open_session("router", connect=[], listen=[endpoint])
         stack.callback(router.close)
         processes = [
-            subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "sim.cli",
-                    "bridge",
-                    "--sim",
-                    f"c172:{TASK}",
-                    "--count",
-                    str(NUM_ENVS // 2),
-                    "--name",
-                    f"bench-{k}",
-                    "--connect",
-                    endpoint,
-                ],
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-            )
+            start_bridge(endpoint, f"bench-{k}", NUM_ENVS // 2, "--sim", f"c172:{TASK}")
             for k in range(2)
         ]
         for process in processes:
