@@ -21,9 +21,9 @@ from agent.evaluation import (
 from agent.landing import episode_frames, evaluate_landing
 from agent.policy import BernoulliPolicy, load_policy
 from bridge.embedded import embedded_router
-from bridge.protocol import DEFAULT_ROUTER_ENDPOINT
+from bridge.protocol import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT
 from bridge.session import open_session
-from recordings.recorder import recording
+from recordings.process import RecordingFailed, recording_process
 from sim.animation import save_gif
 
 DRONE_POLICY = Path(__file__).parent / "policies" / "drone-ppo.pt"
@@ -107,10 +107,15 @@ def run(args: argparse.Namespace) -> int:
     with contextlib.ExitStack() as stack:
         router = None
         if args.record is not None:
-            stack.enter_context(embedded_router(args.router))
-            session = open_session(connect=[args.router])
-            stack.callback(session.close)
-            stack.enter_context(recording(session, args.record))
+            try:
+                stack.enter_context(embedded_router(args.router))
+                session = open_session(connect=[args.router])
+                stack.callback(session.close)
+                bus = [f"--connect={args.router}"]
+                stack.enter_context(recording_process(args.record, session, bus, DEFAULT_PREFIX))
+            except (ValueError, RecordingFailed) as exc:
+                errors.print(f"[red]error:[/red] {exc}")
+                return 2
             router = args.router
         suite = evaluate_suite(
             {policy.name: PolicySpec("file", str(args.policy)), "pid": PID_BASELINE},

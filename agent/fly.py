@@ -28,7 +28,7 @@ import zenoh
 from rich.console import Console
 
 from agent.policy import load_policy
-from bridge.cli import add_bus_arguments, open_bus_session, stop_on_signals
+from bridge.cli import add_bus_arguments, bus_argv, open_bus_session, stop_on_signals
 from bridge.client import RemoteEnv
 from bridge.protocol import (
     DEFAULT_PREFIX,
@@ -41,7 +41,7 @@ from bridge.protocol import (
     decode,
     encode,
 )
-from recordings.recorder import add_record_argument, recording
+from recordings.process import add_record_argument, recording_process
 from sim.c172 import observation_from_telemetry
 from sim.flight import Policy
 
@@ -262,8 +262,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     with contextlib.ExitStack() as stack:
         stack.callback(session.close)
-        stack.enter_context(recording(session, args.record))
         try:
+            stack.enter_context(
+                recording_process(args.record, session, bus_argv(args), args.prefix)
+            )
             autopilot = Autopilot(
                 session, policy, args.bridge, args.instance, args.name, args.prefix
             )

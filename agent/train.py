@@ -49,10 +49,11 @@ from agent.governor import GovernedVectorEnv
 from agent.plots import plot_training
 from agent.sims import parse_agent_sim
 from agent.trainer import ALGORITHMS, Trainer, load_checkpoint, make_config
-from bridge.cli import add_bus_arguments, open_bus_session, stop_on_signals
+from bridge.cli import add_bus_arguments, bus_argv, open_bus_session, stop_on_signals
 from bridge.client import RemoteVectorEnv
-from bridge.protocol import AgentKeys, TrainingMetrics, encode
-from recordings.recorder import add_record_argument, recording
+from bridge.embedded import embedded_router
+from bridge.protocol import DEFAULT_ROUTER_ENDPOINT, AgentKeys, TrainingMetrics, encode
+from recordings.process import RecordingFailed, add_record_argument, recording_process
 from sim import swarm
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -250,11 +251,17 @@ def run(args: argparse.Namespace) -> int:
 
     with contextlib.ExitStack() as stack:
         try:
+            if args.record is not None and not args.remote and args.zenoh_config is None:
+                # In-process envs need no router, but the recorder reaches this session
+                # through one: host it where the session connects, or join the one there.
+                stack.enter_context(embedded_router((args.connect or [DEFAULT_ROUTER_ENDPOINT])[0]))
             trainer, session = build(args, stack, report_bridge)
-        except ValueError as exc:
+            stack.enter_context(
+                recording_process(args.record, session, bus_argv(args), args.prefix)
+            )
+        except (ValueError, RecordingFailed) as exc:
             console.print(f"[red]error:[/red] {exc}")
             return 2
-        stack.enter_context(recording(session, args.record))
         keys = AgentKeys(args.name, args.prefix)
         token = session.liveliness().declare_token(keys.base)
         stack.callback(token.undeclare)

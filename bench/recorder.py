@@ -3,23 +3,23 @@ costs a training loop.
 
 1. **Rate.** A publisher process sends real C172 ``State`` records (``C172Env.telemetry()``,
    about 1 KB of JSON each) on 16 instance keys, through an embedded router in this process,
-   at each offered rate for ``--seconds`` (``max``: as fast as it can). The recorder runs in
-   this process as ``skybridge record`` and ``--record`` run it (Foxglove channels included)
-   and writes a real zstd MCAP file. Reported: what was sent, received and written per
-   second, drops (queue full) and messages lost on the way (sent - received), and how long
-   the writer needed after the last message to have everything on disk.
+   at each offered rate for ``--seconds`` (``max``: as fast as it can). The recorder
+   (:class:`recordings.recorder.Recorder`, what ``skybridge record`` runs, Foxglove channels
+   included) runs in this process and writes a real zstd MCAP file. Reported: what was sent,
+   received and written per second, drops (queue full) and messages lost on the way (sent -
+   received), and how long the writer needed after the last message to have everything on
+   disk.
 2. **Training.** Real training: PPO (``agent.trainer.Trainer``, ``make_config("ppo",
    num_envs=--envs)``, the C172 observation bounds and progress shaping, torch on one thread)
    on a lockstep ``RemoteVectorEnv`` of ``--envs`` C172s hosted by a ``skybridge bridge
-   --sim c172:hold`` process. Rounds of ``--updates`` updates alternate: without a recorder;
-   with ``skybridge record`` in its own process, as a user runs it beside training (started
-   before the round, stopped with SIGTERM after it); and with ``recording(session, path)``
-   on the trainer's own session (what ``--record`` does). Reported: every round's env steps
-   per second (rollouts and updates together), the medians, and the medians of the per-round
-   ratios to the round without, so noise on a shared machine shows.
+   --sim c172:hold`` process. Rounds of ``--updates`` updates alternate: without a recorder,
+   and with the recorder that ``--record`` starts (``recordings.process.recording_process``:
+   ``skybridge record`` in a child process, started before the round, finished with SIGTERM
+   after it). Reported: every round's env steps per second (rollouts and updates together),
+   the medians, and the median of the per-round ratios, so noise on a shared machine shows.
 
-    python bench/recorder.py [--rates 25000 50000 max] [--seconds 4] [--envs 16] [--rounds 5]
-                             [--updates 6]
+    python bench/recorder.py [--rates 25000 50000 max] [--seconds 4] [--envs 16] [--rounds 15]
+                             [--updates 3]
 """
 
 from __future__ import annotations
@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import statistics
 import subprocess
 import sys
@@ -42,14 +41,13 @@ from hosts import start_bridge
 from agent.sims import C172_OBSERVATION_BOUNDS, c172_progress
 from agent.trainer import Trainer, make_config
 from bridge.client import RemoteVectorEnv
+from bridge.protocol import DEFAULT_PREFIX as PREFIX
 from bridge.session import open_session
 from recordings.inspect import inspect_recording
-from recordings.recorder import Recorder, recording
+from recordings.process import recording_process
+from recordings.recorder import Recorder
 
 KEYS = 16
-SUBSCRIBE_S = 0.5  # for a new subscriber to reach the bridge before a round starts
-VARIANTS = ("without", "process", "in_process")
-LABELS = {"without": "without", "process": "skybridge record", "in_process": "in-process --record"}
 PUBLISHER = """
 import json, sys, time
 import zenoh
@@ -118,33 +116,6 @@ def rate_run(router: str, rate: float, seconds: float, folder: Path) -> dict[str
     return result
 
 
-class RecordProcess:
-    """``skybridge record`` in its own process, as a user runs it beside training."""
-
-    def __init__(self, router: str, path: Path) -> None:
-        self.log = path.with_suffix(".log")
-        command = [sys.executable, "-m", "sim.cli", "record", "-o", str(path)]
-        with open(self.log, "w") as log:
-            self.process = subprocess.Popen(
-                [*command, "--connect", router], stdout=subprocess.PIPE, stderr=log, text=True
-            )
-        deadline = time.monotonic() + 60
-        while "recording " not in self.log.read_text():  # its first line: it has subscribed
-            if self.process.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"skybridge record did not start: {self.log.read_text()}")
-            time.sleep(0.05)
-        time.sleep(SUBSCRIBE_S)  # the bridge sees the subscriber and starts publishing State
-
-    def close(self) -> tuple[int, int]:
-        """SIGTERM (the file is finished); the messages it wrote and dropped."""
-        self.process.terminate()
-        out, _ = self.process.communicate(timeout=60)
-        found = re.search(r"recorded (\d+) messages .*?, (\d+) dropped", out)
-        if self.process.returncode != 0 or found is None:
-            raise RuntimeError(f"skybridge record failed: {out} {self.log.read_text()}")
-        return int(found[1]), int(found[2])
-
-
 def train_rate(trainer: Trainer, updates: int) -> float:
     """Env steps per second over ``updates`` PPO updates (rollouts and updates together)."""
     start_step, start = trainer.global_step, time.perf_counter()
@@ -153,8 +124,7 @@ def train_rate(trainer: Trainer, updates: int) -> float:
 
 
 def training_run(router: str, n: int, rounds: int, updates: int, folder: Path) -> dict:
-    """Rounds of PPO training: without a recorder; with ``skybridge record`` in its own
-    process; with ``recording(session, path)`` in the trainer's process (``--record``)."""
+    """Rounds of PPO training, alternately without a recorder and with ``--record``'s."""
     envs = RemoteVectorEnv("c172", n, connect=[router], bridges=["bench-rec"], discover_timeout=60)
     trainer = Trainer(
         envs,
@@ -165,38 +135,23 @@ def training_run(router: str, n: int, rounds: int, updates: int, folder: Path) -
         shaping=c172_progress,
     )
     train_rate(trainer, 1)  # warm up: the first reset, torch's first passes
-    rates: dict[str, list[float]] = {name: [] for name in VARIANTS}
-    written = dict.fromkeys(VARIANTS, 0)
-    dropped = dict.fromkeys(VARIANTS, 0)
+    rates: dict[str, list[float]] = {"without": [], "record": []}
+    written = dropped = 0
     for k in range(rounds):
         rates["without"].append(train_rate(trainer, updates))
-        recorder = RecordProcess(router, folder / f"process-{k}.mcap")
-        try:
-            rates["process"].append(train_rate(trainer, updates))
-        finally:
-            counts = recorder.close()
-        written["process"] += counts[0]
-        dropped["process"] += counts[1]
-        with recording(envs.bus.session, folder / f"inproc-{k}.mcap") as in_process:
-            time.sleep(SUBSCRIBE_S)
-            rates["in_process"].append(train_rate(trainer, updates))
-        stats = in_process.stats()
-        written["in_process"] += stats.written
-        dropped["in_process"] += stats.dropped
-        for path in folder.glob("*-*.mcap"):
-            path.unlink()
+        bus = [f"--connect={router}"]
+        with recording_process(folder / f"record-{k}.mcap", envs.bus.session, bus, PREFIX) as rec:
+            rates["record"].append(train_rate(trainer, updates))
+        summary = rec.close()
+        written, dropped = written + summary.written, dropped + summary.dropped
+        summary.path.unlink()
     envs.close()
-    base = rates["without"]
-    ratios = {
-        name: [r / b for r, b in zip(rates[name], base, strict=True)]
-        for name in VARIANTS
-        if name != "without"
-    }
+    ratios = [r / b for r, b in zip(rates["record"], rates["without"], strict=True)]
     return {
         "rates": rates,
         "median": {name: statistics.median(r) for name, r in rates.items()},
         "ratios": ratios,
-        "ratio": {name: statistics.median(r) for name, r in ratios.items()},
+        "ratio": statistics.median(ratios),
         "written": written,
         "dropped": dropped,
         "batch": trainer.config.batch_size,
@@ -212,8 +167,8 @@ def main() -> None:
     )
     parser.add_argument("--seconds", type=float, default=4.0, help="per rate run")
     parser.add_argument("--envs", type=int, default=16)
-    parser.add_argument("--rounds", type=int, default=5)
-    parser.add_argument("--updates", type=int, default=6, help="PPO updates per round")
+    parser.add_argument("--rounds", type=int, default=15)
+    parser.add_argument("--updates", type=int, default=3, help="PPO updates per round")
     parser.add_argument("--router", default="tcp/127.0.0.1:17518", help="where the router listens")
     args = parser.parse_args()
     torch.set_num_threads(1)  # as the trainer's CLI runs; the cores are the bridge's too
@@ -245,21 +200,15 @@ def main() -> None:
             f"{args.envs} C172s, bridge in another process, torch on 1 thread; "
             f"{args.rounds} alternating rounds x {args.updates} updates x {t['batch']} env steps"
         )
-        print("  per round, env-steps/s: " + " | ".join(LABELS[name] for name in VARIANTS))
-        for k, row in enumerate(zip(*(t["rates"][name] for name in VARIANTS), strict=True)):
-            print(f"    round {k + 1}: " + " ".join(f"{rate:>9.0f}" for rate in row))
-        print(f"  without a recorder      : {t['median']['without']:>9.0f} env-steps/s (median)")
-        for name in VARIANTS[1:]:
-            print(
-                f"  {LABELS[name]:<24}: {t['median'][name]:>9.0f} env-steps/s, "
-                f"recorded {t['written'][name]} messages in all, {t['dropped'][name]} dropped"
-            )
-        for name in VARIANTS[1:]:
-            print(
-                f"  ratio with / without    : {t['ratio'][name]:>9.3f} {LABELS[name]} (rounds: "
-                + " ".join(f"{r:.3f}" for r in t["ratios"][name])
-                + ")"
-            )
+        print("  per round, env-steps/s: without | --record (ratio)")
+        for k, (base, rec) in enumerate(zip(*t["rates"].values(), strict=True)):
+            print(f"    round {k + 1:>2}: {base:>9.0f} {rec:>9.0f}  ({rec / base:.3f})")
+        print(f"  without a recorder : {t['median']['without']:>9.0f} env-steps/s (median)")
+        print(
+            f"  with --record      : {t['median']['record']:>9.0f} env-steps/s (median), recorded "
+            f"{t['written']} messages in all, {t['dropped']} dropped"
+        )
+        print(f"  ratio with / without: {t['ratio']:.3f} (median of the rounds' ratios)")
 
 
 if __name__ == "__main__":

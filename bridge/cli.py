@@ -62,6 +62,18 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def bus_argv(args: argparse.Namespace) -> list[str]:
+    """The options of :func:`add_bus_arguments` that put another command on this one's bus:
+    the endpoints it connects to, its mode and its config file (each listens on its own; the
+    prefix is left to the caller)."""
+    argv = [f"--connect={endpoint}" for endpoint in args.connect or ()]
+    if args.mode is not None:
+        argv.append(f"--mode={args.mode}")
+    if args.zenoh_config is not None:
+        argv.append(f"--zenoh-config={args.zenoh_config}")
+    return argv
+
+
 def open_bus_session(args: argparse.Namespace) -> zenoh.Session:
     """A session on the settings of :func:`add_bus_arguments`; ``ValueError`` if bad."""
     return open_session(args.mode, args.connect, args.listen, args.zenoh_config)

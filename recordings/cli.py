@@ -7,7 +7,9 @@ status 2, never a traceback; ``inspect --recover`` salvages an unfinished one.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import threading
 import time
 from pathlib import Path
@@ -92,6 +94,12 @@ def register_record(subparsers: argparse._SubParsersAction) -> None:
         "--no-foxglove", action="store_true", help="raw bus channels only, no derived ones"
     )
     parser.add_argument("--fsync", action="store_true", help="fsync at every flush")
+    parser.add_argument(
+        "--stop-with-parent",
+        action="store_true",
+        help="also stop (finishing the file) when the process that started this one exits, "
+        "as the recorder of an agent command's --record does",
+    )
     add_service_name_argument(parser, "recorder")
     add_bus_arguments(parser)
     parser.set_defaults(handler=run_record)
@@ -115,8 +123,19 @@ def _status(stats: RecorderStats, path: Path, elapsed: float) -> str:
     )
 
 
+def _yield_on_wakeup() -> None:
+    """Run this process (and the threads it starts) under ``SCHED_BATCH``: the same share of
+    the CPU, but a recorder that wakes for a sample does not preempt a process that is running,
+    such as the lockstep loop of a training it records. Where the OS has no such policy the
+    recorder runs as it is."""
+    with contextlib.suppress(AttributeError, OSError):
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+
+
 def run_record(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
+    _yield_on_wakeup()  # before the session and the writer start their threads
+    parent = os.getppid()
     path = recording_path(args.output)
     try:
         service = ServiceKeys("recorder", args.name, args.prefix)
@@ -141,14 +160,16 @@ def run_record(args: argparse.Namespace) -> int:
         session.close()
         return _error(console, f"{path}: {exc.strerror or exc}")
     token = session.liveliness().declare_token(service.token)
-    console.print(f"recording {', '.join(config.expressions)} into {path}; Ctrl-C stops")
     started = time.monotonic()
     try:
+        console.print(f"recording {', '.join(config.expressions)} into {path}; Ctrl-C stops")
         with Live(console=console, transient=True, auto_refresh=False) as live:
             while not stop.wait(1.0 if args.duration is None else min(1.0, args.duration)):
                 elapsed = time.monotonic() - started
                 live.update(_status(recorder.stats(), path, elapsed), refresh=True)
                 if args.duration is not None and elapsed >= args.duration:
+                    break
+                if args.stop_with_parent and os.getppid() != parent:
                     break
     finally:
         token.undeclare()

@@ -29,20 +29,13 @@ them in ``keys`` explicitly. Lockstep ``step`` / ``reset`` queries are request a
 publications, so a recorder never sees them; the ``State`` published after every step carries
 the flight, and ``Event`` its episodes.
 
-For commands that take ``--record PATH`` (the agent's train / fly / eval)::
-
-    from recordings.recorder import add_record_argument, recording
-
-    add_record_argument(parser)                      # adds --record PATH
-    ...
-    with recording(session, args.record) as recorder:  # a no-op when args.record is None
-        train(...)
-    # recorder.paths: the files written; recorder.stats(): received / written / dropped
+``recording(session, path)`` records ``session``'s bus for the duration of a block, in this
+process (``skybridge up`` does). The agent's ``--record`` runs the ``skybridge record`` command
+in a child process instead (:mod:`recordings.process`), off the training loop's GIL.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import json
@@ -86,6 +79,10 @@ LIBRARY = f"skybridge-recorder/{PROTOCOL_VERSION} mcap-python/{mcap.__version__}
 METADATA_NAME = "skybridge.recording"
 _STOP = object()
 _QUIET_S = 0.05
+# On close, what was published just before (a lockstep bridge puts a step's states after its
+# reply) is still on its way: wait until the stream pauses this long, at most _LINGER_MAX_S.
+_LINGER_QUIET_S = 0.1
+_LINGER_MAX_S = 1.0
 _POLL_S = 0.005  # how long the writer lets a burst of samples gather (see Recorder._run)
 _SEQUENCE_MASK = 0xFFFFFFFF
 
@@ -204,6 +201,7 @@ class Recorder:
         self._dropped = 0
         self._drop_lock = threading.Lock()
         self._failed = False
+        self._last_sample = time.monotonic()
         self._closed = False  # the writer has finished: later samples count as dropped
         self.error = ""
 
@@ -224,7 +222,14 @@ class Recorder:
         return self
 
     def close(self) -> RecorderStats:
-        """Unsubscribe, write what is queued, and finish the file (summary, index, footer)."""
+        """Let the messages on their way arrive (until none has come for a moment, at most a
+        second), unsubscribe, write what is queued, and finish the file (summary, index,
+        footer)."""
+        give_up = time.monotonic() + _LINGER_MAX_S
+        while self._subscribers and time.monotonic() < give_up:
+            if time.monotonic() - self._last_sample >= _LINGER_QUIET_S:
+                break
+            time.sleep(0.01)
         for subscriber in self._subscribers:
             subscriber.undeclare()
         self._subscribers.clear()
@@ -256,6 +261,7 @@ class Recorder:
     # -- the subscriber: cheap, never blocks ----------------------------------------------------
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        self._last_sample = time.monotonic()
         if self._closed or self._failed or self._queue.qsize() >= self.config.max_queue:
             with self._drop_lock:
                 self._dropped += 1
@@ -489,15 +495,3 @@ def recording(
         yield recorder
     finally:
         recorder.close()
-
-
-def add_record_argument(parser: argparse.ArgumentParser) -> None:
-    """``--record PATH``: record the bus into an MCAP file while the command runs."""
-    parser.add_argument(
-        "--record",
-        type=Path,
-        default=None,
-        metavar="PATH",
-        help="record every bus message into this MCAP file while the command runs "
-        "(open it with skybridge inspect / plot / replay, or in Foxglove Studio)",
-    )

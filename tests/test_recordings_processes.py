@@ -1,5 +1,6 @@
 """``skybridge record`` as real processes: kill -9 loses at most the last second, SIGTERM
-finishes the file (the Quickstart's ``skybridge up`` recording: tests/test_up.py)."""
+finishes the file (the Quickstart's ``skybridge up`` recording: tests/test_up.py); and the
+agent's ``--record``, which runs it as a child process."""
 
 from __future__ import annotations
 
@@ -10,11 +11,16 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+import pytest
+
+from bridge.client import RemoteVectorEnv
 from bridge.protocol import State, decode, encode
 from bridge.session import open_session
 from recordings.inspect import inspect_recording
+from recordings.process import RecorderProcess, RecordingFailed, recording_process
 from sim.cli import main
-from tests.bus import stop, wait_until
+from tests.bus import free_endpoint, stop, wait_until
 from tests.test_recordings import payloads
 
 KEY = "skybridge/c172/kill/0/state"
@@ -80,3 +86,93 @@ def test_kill_9_loses_at_most_the_last_second_and_sigterm_finishes_the_file(
     recovered = steps_in(out)
     assert recovered[: len(older)] == older
     assert report["recovered"]["messages"] == len(recovered)
+
+
+# -- --record: skybridge record in a child process (recordings.process) -------------------------
+
+PARENT = """
+import sys, time
+from bridge.session import open_session
+from recordings.process import recording_process
+router, path = sys.argv[1], sys.argv[2]
+session = open_session(connect=[router])
+with recording_process(path, session, [f"--connect={router}"], "skybridge") as recorder:
+    print(recorder.process.pid, flush=True)
+    time.sleep(600)  # killed with -9 before this ends
+"""
+
+
+def test_record_process_records_every_step_and_finishes_the_file(hosted, router_endpoint, tmp_path):
+    hosted("child", 2)
+    path = tmp_path / "child.mcap"
+    envs = RemoteVectorEnv("c172", 2, connect=[router_endpoint], bridges=["child"])
+    try:
+        envs.reset(seed=3)
+        bus = [f"--connect={router_endpoint}"]
+        with recording_process(path, envs.bus.session, bus, "skybridge") as recorder:
+            assert recorder.process.poll() is None  # it runs beside this process
+            time.sleep(0.3)  # the subscription reaches the bridge's session too
+            # then at full speed: the last step's states are still on their way at the end
+            for _ in range(40):
+                envs.step(np.zeros((2, 4)))
+        summary = recorder.close()  # closed by the block; the same summary again
+    finally:
+        envs.close()
+    assert recorder.process.returncode == 0
+    assert summary.path == path
+    assert summary.dropped == 0
+    found = payloads(path)  # a finished file: the reader needs its summary and index
+    for i in range(2):
+        steps = [decode(b, State).step for b in found[f"skybridge/c172/child/{i}/state"]]
+        assert steps == list(range(1, 41))  # every step flown inside the block, in order
+    assert summary.written + summary.derived == sum(len(rows) for rows in found.values())
+
+
+def exited(pid: int) -> bool:
+    """Gone, or a zombie: an orphan is reaped by whoever adopts it, if anyone does."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except FileNotFoundError:
+        return True
+
+
+def test_record_process_stops_with_its_parent_and_leaves_a_finished_file(router_endpoint, tmp_path):
+    path = tmp_path / "orphan.mcap"
+    parent = subprocess.Popen(
+        [sys.executable, "-c", PARENT, router_endpoint, str(path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        child = int(parent.stdout.readline())
+        parent.kill()  # kill -9: the command never leaves its block
+        parent.wait(timeout=10)
+        assert wait_until(lambda: exited(child), timeout=15)
+    finally:
+        stop(parent)
+    assert inspect_recording(path).messages >= 0  # finished: no --recover needed
+
+
+def test_record_process_errors_are_clear(router_endpoint, tmp_path):
+    session = open_session(connect=[router_endpoint])
+    try:
+        with pytest.raises(RecordingFailed, match=r"the recorder exited: .*error"):
+            RecorderProcess(
+                "/proc/no/such.mcap", session, [f"--connect={router_endpoint}"], "skybridge"
+            )
+        nowhere = free_endpoint()  # no router: the recorder never reaches this session
+        with pytest.raises(RecordingFailed, match="did not reach this command's bus within 2 s"):
+            RecorderProcess(tmp_path / "x.mcap", session, [f"--connect={nowhere}"], "skybridge", 2)
+    finally:
+        session.close()
+
+
+def test_train_record_in_process_records_every_update(tmp_path):
+    endpoint = free_endpoint()  # train hosts a router here for its recorder
+    path = tmp_path / "train.mcap"
+    argv = ["agent", "train", "--sim", "c172", "--algo", "ppo", "--num-envs", "2"]
+    argv += ["--steps", "256", "--run-dir", str(tmp_path / "run"), "--quiet"]
+    assert main([*argv, "--record", str(path), "--connect", endpoint]) == 0
+    metrics = [json.loads(b) for b in payloads(path)["skybridge/agent/trainer/metrics"]]
+    assert [m["update"] for m in metrics] == [1, 2]
