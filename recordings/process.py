@@ -28,7 +28,9 @@ import re
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+import uuid
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -74,7 +76,7 @@ class RecorderProcess:
         ready_s: float = READY_S,
     ) -> None:
         self.path = Path(path)
-        self.name = f"record-{id(self):x}"
+        self.name = f"record-{uuid.uuid4().hex[:8]}"
         self._outcome: RecordingSummary | RecordingFailed | None = None
         command = [sys.executable, "-m", "sim.cli", "record", "-o", str(self.path)]
         command += ["--name", self.name, "--prefix", prefix, "--stop-with-parent", *bus]
@@ -104,11 +106,14 @@ class RecorderProcess:
         return " ".join(self._read(self._err).split()) or "no output"
 
     def _wait_ready(self, session: zenoh.Session, key: str, ready_s: float) -> None:
-        """Until a publisher of ours on a key the recorder subscribes to sees it matched."""
+        """Until the recorder's liveliness token (declared once it has subscribed) reaches
+        ``session``, and a publisher of ours on a key it records sees the subscription."""
+        up = threading.Event()
+        token = session.liveliness().declare_subscriber(key, lambda _: up.set(), history=True)
         probe = session.declare_publisher(key)  # never put: only its matching status is read
         try:
             deadline = time.monotonic() + ready_s
-            while not probe.matching_status.matching:
+            while not (up.is_set() and probe.matching_status.matching):
                 if self.process.poll() is not None:
                     raise RecordingFailed(f"the recorder exited: {self._said()}")
                 if time.monotonic() > deadline:
@@ -119,6 +124,7 @@ class RecorderProcess:
                 time.sleep(0.02)
         finally:
             probe.undeclare()
+            token.undeclare()
 
     def close(self, timeout_s: float = STOP_S) -> RecordingSummary:
         """SIGTERM, then wait for the finished file; ``RecordingFailed`` if it went wrong.
