@@ -157,6 +157,9 @@ AGENT_SIMS: dict[str, AgentSim] = {
         magnitudes=C172_MAGNITUDES,
         shaping=c172_shaping,
         governor=GovernorConfig(),
+        # A2C's default 7e-4 held the seed task at 93.7 % in band after 600 k steps; 1e-3
+        # reached the criterion at 450 k (bench/train_c172.py, seed 0; docs/agent.md).
+        settings={"a2c": {"learning_rate": 1e-3}},
     ),
     "drone": AgentSim(
         name="drone",

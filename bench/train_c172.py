@@ -6,8 +6,9 @@ the deterministic policy flies the criterion: 20 seeded S1 episodes (seeds 0..19
 5-minute seed task) with 0 crashes and >= 95 % of the time in band (+-10 ft and +-15 deg). The
 wall time to the criterion counts training only. At the end, each final policy flies S1-S3.
 
-* ``ours-a2c``, ``ours-ppo``: :mod:`agent` with its defaults (``make_config``), the C172 input
-  bounds and progress shaping of :mod:`agent.sims`.
+* ``ours-a2c``, ``ours-ppo``: :mod:`agent` with its defaults (``make_config``) and the C172's
+  settings (``AGENT_SIMS["c172"].settings``, as ``skybridge agent train`` uses them), the C172
+  input bounds and progress shaping of :mod:`agent.sims`.
 * ``sb3-a2c``, ``sb3-ppo``: ``stable_baselines3.A2C`` / ``PPO("MlpPolicy", env)`` with default
   settings on a ``DummyVecEnv`` of the same 16 envs.
 * ``ours-ppo-bus``: our PPO over the bus: ``RemoteVectorEnv`` over two ``skybridge bridge``
@@ -130,7 +131,7 @@ def train_ours(run: Run, algo: str, envs: gym.vector.VectorEnv, args: argparse.N
     trainer = Trainer(
         envs,
         algo,
-        make_config(algo, num_envs=NUM_ENVS),
+        make_config(algo, **{**agent_sim.settings.get(algo, {}), "num_envs": NUM_ENVS}),
         seed=args.seed,
         observation_bounds=agent_sim.observation_bounds,
         shaping=c172_progress,  # the seed task's criterion: no governor, no target steps

@@ -14,20 +14,23 @@ from bridge.server import Bridge
 from bridge.session import open_session
 from bridge.sims import parse_sim
 
-ADDRESS_IN_USE = "Address already in use"  # the OS's words, in Zenoh's error for a taken port
+# The OS's words, in Zenoh's error, for an endpoint taken here or on another machine.
+ADDRESS_IN_USE = "Address already in use"
+NOT_HERE = "Cannot assign requested address"
 
 
 @contextlib.contextmanager
 def embedded_router(router: str = DEFAULT_ROUTER_ENDPOINT) -> Iterator[zenoh.Session | None]:
     """Run a router listening on ``router`` for as long as the context lasts, or, if the
-    endpoint is taken, assume a router is there to join. Yields the router's session, or
-    ``None`` when it joins one; a malformed endpoint raises ``ValueError``."""
+    endpoint is taken (or is another machine's address), assume a router is there to join.
+    Yields the router's session, or ``None`` when it joins one; a malformed endpoint raises
+    ``ValueError``."""
     try:
         router_session = open_session("router", connect=[], listen=[router])
     except ValueError as exc:
-        if ADDRESS_IN_USE not in str(exc):
+        if ADDRESS_IN_USE not in str(exc) and NOT_HERE not in str(exc):
             raise
-        yield None  # the endpoint is taken: assume a router is there and join it
+        yield None  # a router is there, or the endpoint is not ours to listen on: join it
         return
     try:
         yield router_session

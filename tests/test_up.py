@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+from bridge.embedded import embedded_router
 from bridge.mavlink import mav, mavutil
 from recordings.inspect import inspect_recording
 from recordings.reader import iter_messages, open_recording
@@ -244,3 +245,17 @@ def test_a_malformed_router_endpoint_is_the_routers_error_not_a_join(tmp_path, c
     assert "Endpoints must be of the form <protocol>/<address>[?<metadata>]: garbage" in err
     assert ".rs:" not in err  # no Rust source locations, no parser debug output
     assert "Json5Err" not in err
+
+
+def test_embedded_router_hosts_a_free_endpoint_and_joins_a_taken_or_remote_one(router_endpoint):
+    free = free_endpoint()
+    with embedded_router(free) as hosted:
+        assert hosted is not None  # nothing listened there: it hosts the router
+        with embedded_router(free) as joined:
+            assert joined is None  # now taken: it joins
+    with embedded_router(router_endpoint) as joined:
+        assert joined is None
+    with embedded_router("tcp/192.0.2.1:7447") as joined:  # TEST-NET-1: never this machine's
+        assert joined is None
+    with pytest.raises(ValueError, match="Endpoints must be of the form"), embedded_router("x"):
+        pass
