@@ -1,5 +1,6 @@
 """The recorder bench runs (in short form); its figures are read by people, not asserted."""
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -31,4 +32,10 @@ def test_recorder_bench_reports_rates_drops_and_the_training_ratio():
         assert int(received) == int(written)  # every received message is in the file
         assert int(dropped) == 0
     assert "ratio with / without" in result.stdout
-    assert "skybridge record" in result.stdout  # the recorder in its own process ran too
+    # --record's recorder (a child process) wrote the round's states, and dropped none
+    recorded = re.search(
+        r"with --record .* recorded (\d+) messages in all, (\d+) dropped", result.stdout
+    )
+    assert recorded is not None, result.stdout
+    assert int(recorded[1]) > 0
+    assert int(recorded[2]) == 0
