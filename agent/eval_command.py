@@ -23,7 +23,7 @@ from agent.policy import BernoulliPolicy, load_policy
 from bridge.embedded import embedded_router
 from bridge.protocol import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT
 from bridge.session import open_session
-from recordings.process import RecordingFailed, recording_process
+from recordings.process import RecordingFailed, recording_process, reports_recording_failure
 from sim.animation import save_gif
 
 DRONE_POLICY = Path(__file__).parent / "policies" / "drone-ppo.pt"
@@ -88,6 +88,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=run)
 
 
+@reports_recording_failure
 def run(args: argparse.Namespace) -> int:
     console, errors = Console(stderr=args.json), Console(stderr=True)
     if args.sim == "drone":

@@ -41,7 +41,7 @@ from bridge.protocol import (
     decode,
     encode,
 )
-from recordings.process import add_record_argument, recording_process
+from recordings.process import add_record_argument, recording_process, reports_recording_failure
 from sim.c172 import observation_from_telemetry
 from sim.flight import Policy
 
@@ -249,6 +249,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=run)
 
 
+@reports_recording_failure
 def run(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     if args.pace < 0 or (args.duration is not None and args.duration <= 0):

@@ -53,7 +53,12 @@ from bridge.cli import add_bus_arguments, bus_argv, open_bus_session, stop_on_si
 from bridge.client import RemoteVectorEnv
 from bridge.embedded import embedded_router
 from bridge.protocol import DEFAULT_ROUTER_ENDPOINT, AgentKeys, TrainingMetrics, encode
-from recordings.process import RecordingFailed, add_record_argument, recording_process
+from recordings.process import (
+    RecordingFailed,
+    add_record_argument,
+    recording_process,
+    reports_recording_failure,
+)
 from sim import swarm
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -229,6 +234,7 @@ def build(
     return trainer, session
 
 
+@reports_recording_failure
 def run(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     if args.resume and args.run_dir is None:

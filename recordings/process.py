@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import re
 import subprocess
 import sys
@@ -31,12 +32,13 @@ import tempfile
 import threading
 import time
 import uuid
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
 import zenoh
+from rich.console import Console
 
 from bridge.protocol import ServiceKeys
 
@@ -174,6 +176,22 @@ def recording_process(
         yield recorder
     finally:
         recorder.close()
+
+
+def reports_recording_failure(run: Callable[[argparse.Namespace], int]):
+    """Wrap a command's ``run(args)``: a recorder that failed on the way (it died, or did not
+    finish its file) is an ``error:`` line and exit status 1 when the command ends, not a
+    traceback; what the command itself wrote (checkpoints, policies) is kept."""
+
+    @functools.wraps(run)
+    def wrapped(args: argparse.Namespace) -> int:
+        try:
+            return run(args)
+        except RecordingFailed as exc:
+            Console(stderr=True).print(f"[red]error:[/red] --record: {exc}", highlight=False)
+            return 1
+
+    return wrapped
 
 
 def add_record_argument(parser: argparse.ArgumentParser) -> None:

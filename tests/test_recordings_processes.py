@@ -4,7 +4,9 @@ agent's ``--record``, which runs it as a child process."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -176,3 +178,32 @@ def test_train_record_in_process_records_every_update(tmp_path):
     assert main([*argv, "--record", str(path), "--connect", endpoint]) == 0
     metrics = [json.loads(b) for b in payloads(path)["skybridge/agent/trainer/metrics"]]
     assert [m["update"] for m in metrics] == [1, 2]
+
+
+def test_a_recorder_that_dies_is_reported_when_the_command_ends(tmp_path):
+    path, run_dir = tmp_path / "died.mcap", tmp_path / "run"
+    command = [sys.executable, "-m", "sim.cli", "agent", "train", "--sim", "c172", "--quiet"]
+    command += ["--algo", "ppo", "--num-envs", "2", "--steps", "4096", "--run-dir", str(run_dir)]
+    command += ["--record", str(path), "--connect", free_endpoint()]
+    train = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        said = train.stderr.readline()  # "training ppo on c172 ...": recording has started
+        assert said.startswith("training "), said
+        os.kill(recorders_of(path)[0], signal.SIGKILL)
+        _, err = train.communicate(timeout=120)
+    finally:
+        stop(train)
+    assert train.returncode == 1, err
+    assert "error: --record: the recorder failed (exit status -9)" in " ".join(err.split())
+    assert (run_dir / "checkpoint.pt").is_file()  # the training itself finished and was saved
+
+
+def recorders_of(path: Path) -> list[int]:
+    """The pids of the ``skybridge record`` processes writing ``path``."""
+    pids = []
+    for proc in Path("/proc").glob("[0-9]*"):
+        with contextlib.suppress(OSError):
+            argv = (proc / "cmdline").read_bytes().split(b"\0")
+            if b"record" in argv and str(path).encode() in argv:
+                pids.append(int(proc.name))
+    return pids
