@@ -12,6 +12,7 @@ its own session (a Ctrl-C on the terminal reaches the command alone, which then 
 order) and stops by itself if the command dies (``--stop-with-parent``), so a killed command
 leaves a finished file, not a recorder running on.
 
+    from bridge.cli import bus_argv
     from recordings.process import add_record_argument, recording_process
 
     add_record_argument(parser)  # adds --record PATH
@@ -178,7 +179,9 @@ def recording_process(
         recorder.close()
 
 
-def reports_recording_failure(run: Callable[[argparse.Namespace], int]):
+def reports_recording_failure(
+    run: Callable[[argparse.Namespace], int],
+) -> Callable[[argparse.Namespace], int]:
     """Wrap a command's ``run(args)``: a recorder that failed on the way (it died, or did not
     finish its file) is an ``error:`` line and exit status 1 when the command ends, not a
     traceback; what the command itself wrote (checkpoints, policies) is kept."""
