@@ -286,8 +286,11 @@ def test_a_checkpoint_write_killed_at_random_moments_leaves_a_file_that_loads(tm
     seed = 2026_12_15
     rng = np.random.default_rng(seed)
     path = tmp_path / "checkpoint.pt"
-    mid_write = 0
-    for kill in range(3):
+    mid_write = kills = 0
+    # At least 3 kills at random moments; more (up to 10) until one has landed inside a write,
+    # which nearly every kill does, but a loaded machine may put a few between two writes.
+    while kills < 3 or (not mid_write and kills < 10):
+        kill, kills = kills, kills + 1
         writer = subprocess.Popen(
             [sys.executable, "-c", WRITE_FOREVER, str(path)],
             stdout=subprocess.PIPE,
@@ -309,5 +312,5 @@ def test_a_checkpoint_write_killed_at_random_moments_leaves_a_file_that_loads(tm
         assert state["weights"].shape == (8_000_000,), (kill, seed)
         # Nothing acknowledged is lost: the last file reported written, or the next one.
         assert state["written"] in (acknowledged, acknowledged + 1), (kill, seed)
-    print(f"\n3 kills of a checkpoint writer (seed {seed}): {mid_write} during a write")
+    print(f"\n{kills} kills of a checkpoint writer (seed {seed}): {mid_write} during a write")
     assert mid_write >= 1, seed  # the kills did land inside writes
