@@ -24,7 +24,7 @@ from bridge.protocol import ServiceKeys
 from recordings.inspect import Inspection, RecoverReport, inspect_recording, recover
 from recordings.plot import plot_recording
 from recordings.reader import RecordingError
-from recordings.recorder import Recorder, RecorderConfig, RecorderStats
+from recordings.recorder import Recorder, RecorderConfig, RecorderStats, stop_line
 from recordings.replay import ReplayConfig, replay
 
 
@@ -175,11 +175,7 @@ def run_record(args: argparse.Namespace) -> int:
         token.undeclare()
         stats = recorder.close()
         session.close()
-    files = ", ".join(str(p) for p in recorder.paths)
-    print(
-        f"recorded {stats.written} messages on {stats.channels} channels "
-        f"({stats.derived} Foxglove messages), {stats.dropped} dropped, into {files}"
-    )
+    print(stop_line(stats, recorder.paths))
     if stats.error:
         return _error(console, f"the recorder failed: {stats.error}")
     return 0

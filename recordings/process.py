@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
-import re
 import subprocess
 import sys
 import tempfile
@@ -42,12 +41,10 @@ import zenoh
 from rich.console import Console
 
 from bridge.protocol import ServiceKeys
+from recordings.recorder import parse_stop_line
 
 READY_S = 30.0  # for the recorder to start and its subscription to reach the command
 STOP_S = 60.0  # for it to write what it holds and finish the file after SIGTERM
-_SUMMARY = re.compile(
-    r"recorded (\d+) messages on (\d+) channels \((\d+) Foxglove messages\), (\d+) dropped"
-)
 
 
 class RecordingFailed(RuntimeError):
@@ -155,12 +152,12 @@ class RecorderProcess:
                 f"the recorder did not finish {self.path} within {timeout_s:g} s; killed "
                 f"(salvage it with: skybridge inspect --recover {self.path})"
             ) from None
-        found = _SUMMARY.search(self._read(self._out))
-        if self.process.returncode != 0 or found is None:
+        counts = parse_stop_line(self._read(self._out))
+        if self.process.returncode != 0 or counts is None:
             raise RecordingFailed(
                 f"the recorder failed (exit status {self.process.returncode}): {self._said()}"
             )
-        return RecordingSummary(self.path, *(int(group) for group in found.groups()))
+        return RecordingSummary(self.path, *counts)
 
 
 @contextlib.contextmanager

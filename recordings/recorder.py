@@ -41,9 +41,10 @@ import dataclasses
 import json
 import os
 import queue
+import re
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -144,6 +145,29 @@ class RecorderStats:
     channels: int
     files: int
     error: str  # the writer's failure, or ""
+
+
+_STOP_LINE = re.compile(
+    r"recorded (\d+) messages on (\d+) channels \((\d+) Foxglove messages\), (\d+) dropped, into "
+)
+
+
+def stop_line(stats: RecorderStats, paths: Sequence[Path]) -> str:
+    """The line ``skybridge record`` prints when it stops; :func:`parse_stop_line` reads it."""
+    files = ", ".join(str(path) for path in paths)
+    return (
+        f"recorded {stats.written} messages on {stats.channels} channels "
+        f"({stats.derived} Foxglove messages), {stats.dropped} dropped, into {files}"
+    )
+
+
+def parse_stop_line(text: str) -> tuple[int, int, int, int] | None:
+    """``(written, channels, derived, dropped)`` from a :func:`stop_line` in ``text``."""
+    found = _STOP_LINE.search(text)
+    if found is None:
+        return None
+    written, channels, derived, dropped = (int(group) for group in found.groups())
+    return written, channels, derived, dropped
 
 
 @dataclass
