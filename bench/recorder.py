@@ -15,8 +15,11 @@ costs a training loop.
    --sim c172:hold`` process. Rounds of ``--updates`` updates alternate: without a recorder,
    and with the recorder that ``--record`` starts (``recordings.process.recording_process``:
    ``skybridge record`` in a child process, started before the round, finished with SIGTERM
-   after it). Reported: every round's env steps per second (rollouts and updates together),
-   the medians, and the median of the per-round ratios, so noise on a shared machine shows.
+   after it). A third variant in each round runs a subscriber process that receives the same
+   messages and does nothing with them: what the bus costs (the bridge builds and sends a
+   ``State`` per aircraft and step once anyone subscribes) apart from what recording them
+   costs. Reported: every round's env steps per second (rollouts and updates together), the
+   medians, and the median of the per-round ratios, so noise on a shared machine shows.
 
     python bench/recorder.py [--rates 25000 50000 max] [--seconds 4] [--envs 16] [--rounds 15]
                              [--updates 3]
@@ -32,10 +35,12 @@ import subprocess
 import sys
 import tempfile
 import time
-from contextlib import ExitStack
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import torch
+import zenoh
 from hosts import start_bridge
 
 from agent.sims import C172_OBSERVATION_BOUNDS, c172_progress
@@ -77,6 +82,44 @@ print(json.dumps({"sent": sent, "seconds": time.perf_counter() - start, "bytes":
     State("bench", 0, 1, 0, False, time.time_ns(), telemetry)))}))
 session.close()
 """
+# Receives everything under the prefix and does nothing with it; says "ready" on stdout once
+# subscribed, stops at the end of stdin.
+NULL_SUBSCRIBER = """
+import sys
+from bridge.session import open_session
+
+session = open_session(connect=[sys.argv[1]])
+subscriber = session.declare_subscriber(sys.argv[2] + "/**", lambda sample: None)
+print("ready", flush=True)
+sys.stdin.read()
+subscriber.undeclare()
+session.close()
+"""
+
+
+@contextmanager
+def null_subscriber(router: str, session: zenoh.Session) -> Iterator[None]:
+    """:data:`NULL_SUBSCRIBER` in a process, for the duration of the block, which starts once
+    its subscription reaches ``session``."""
+    process = subprocess.Popen(
+        [sys.executable, "-c", NULL_SUBSCRIBER, router, PREFIX],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    probe = session.declare_publisher(f"{PREFIX}/bench/probe")
+    try:
+        if process.stdout.readline().strip() != "ready":
+            raise RuntimeError("the null subscriber did not start")
+        deadline = time.monotonic() + 30
+        while not probe.matching_status.matching:
+            if time.monotonic() > deadline:
+                raise RuntimeError("the null subscriber did not reach the bus in 30 s")
+            time.sleep(0.01)
+        yield
+    finally:
+        probe.undeclare()
+        process.communicate("", timeout=30)
 
 
 def rate_run(router: str, rate: float, seconds: float, folder: Path) -> dict[str, float]:
@@ -135,10 +178,12 @@ def training_run(router: str, n: int, rounds: int, updates: int, folder: Path) -
         shaping=c172_progress,
     )
     train_rate(trainer, 1)  # warm up: the first reset, torch's first passes
-    rates: dict[str, list[float]] = {"without": [], "record": []}
+    rates: dict[str, list[float]] = {"without": [], "record": [], "null": []}
     written = dropped = 0
     for k in range(rounds):
         rates["without"].append(train_rate(trainer, updates))
+        with null_subscriber(router, envs.bus.session):
+            rates["null"].append(train_rate(trainer, updates))
         bus = [f"--connect={router}"]
         with recording_process(folder / f"record-{k}.mcap", envs.bus.session, bus, PREFIX) as rec:
             rates["record"].append(train_rate(trainer, updates))
@@ -146,12 +191,15 @@ def training_run(router: str, n: int, rounds: int, updates: int, folder: Path) -
         written, dropped = written + summary.written, dropped + summary.dropped
         summary.path.unlink()
     envs.close()
-    ratios = [r / b for r, b in zip(rates["record"], rates["without"], strict=True)]
+    ratios = {
+        name: [r / b for r, b in zip(rates[name], rates["without"], strict=True)]
+        for name in ("record", "null")
+    }
     return {
         "rates": rates,
         "median": {name: statistics.median(r) for name, r in rates.items()},
         "ratios": ratios,
-        "ratio": statistics.median(ratios),
+        "ratio": {name: statistics.median(r) for name, r in ratios.items()},
         "written": written,
         "dropped": dropped,
         "batch": trainer.config.batch_size,
@@ -200,15 +248,23 @@ def main() -> None:
             f"{args.envs} C172s, bridge in another process, torch on 1 thread; "
             f"{args.rounds} alternating rounds x {args.updates} updates x {t['batch']} env steps"
         )
-        print("  per round, env-steps/s: without | --record (ratio)")
-        for k, (base, rec) in enumerate(zip(*t["rates"].values(), strict=True)):
-            print(f"    round {k + 1:>2}: {base:>9.0f} {rec:>9.0f}  ({rec / base:.3f})")
+        print("  per round, env-steps/s: without | --record (ratio) | null subscriber (ratio)")
+        for k, (base, rec, null) in enumerate(zip(*t["rates"].values(), strict=True)):
+            print(
+                f"    round {k + 1:>2}: {base:>9.0f} {rec:>9.0f} ({rec / base:.3f})"
+                f" {null:>9.0f} ({null / base:.3f})"
+            )
         print(f"  without a recorder : {t['median']['without']:>9.0f} env-steps/s (median)")
         print(
             f"  with --record      : {t['median']['record']:>9.0f} env-steps/s (median), recorded "
             f"{t['written']} messages in all, {t['dropped']} dropped"
         )
-        print(f"  ratio with / without: {t['ratio']:.3f} (median of the rounds' ratios)")
+        print(
+            f"  a null subscriber  : {t['median']['null']:>9.0f} env-steps/s (median): the "
+            "messages sent, none recorded"
+        )
+        print(f"  ratio with / without: {t['ratio']['record']:.3f} (median of the rounds' ratios)")
+        print(f"  ratio null / without: {t['ratio']['null']:.3f}")
 
 
 if __name__ == "__main__":
