@@ -20,9 +20,9 @@ Beside the raw channels go Foxglove well-known messages derived from ``State`` a
 
 The subscriber callback only stamps the sample and queues it; a writer thread does the rest.
 What the queue cannot hold (``max_queue`` samples) is dropped and counted, never blocked on.
-While samples keep coming the writer drains the queue every few milliseconds instead of
-waking for each one (see :meth:`Recorder._run`): on a training bus that publishes a
-``State`` per aircraft and step, per-sample wake-ups cost more CPU than the writing does.
+While samples keep coming the writer drains the queue every 20 ms instead of waking for each
+one (see :meth:`Recorder._run`): on a training bus that publishes a ``State`` per aircraft and
+step, per-sample wake-ups cost more CPU than the writing does.
 
 Zenoh's ``*`` and ``**`` never match a chunk that starts with ``@``: to record such keys, name
 them in ``keys`` explicitly. Lockstep ``step`` / ``reset`` queries are request and reply, not
@@ -84,7 +84,9 @@ _QUIET_S = 0.05
 # reply) is still on its way: wait until the stream pauses this long, at most _LINGER_MAX_S.
 _LINGER_QUIET_S = 0.1
 _LINGER_MAX_S = 1.0
-_POLL_S = 0.005  # how long the writer lets a burst of samples gather (see Recorder._run)
+# How long the writer lets a burst of samples gather (see Recorder._run): 20 ms took 13 % less
+# CPU a message than 5 ms at 2,500 States a second, and is far inside the flush interval.
+_POLL_S = 0.02
 _SEQUENCE_MASK = 0xFFFFFFFF
 
 
