@@ -44,6 +44,12 @@ import torch
 from agent.networks import ActorCritic, NetworkConfig
 from agent.normalization import RunningNormalizer
 
+# How CAPS measures a change of the mean action, per action dimension (OnPolicyConfig).
+SMOOTHNESS_NORMS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
+    "squared": torch.square,
+    "l1": torch.abs,
+}
+
 
 @dataclass(frozen=True)
 class OnPolicyConfig:
@@ -51,9 +57,13 @@ class OnPolicyConfig:
 
     ``temporal_smoothness`` and ``spatial_smoothness`` weigh CAPS's action-smoothness
     regularisers (Mysore et al., 2021, "Regularizing action policies for smooth control"):
-    the squared change of the mean action between consecutive observations, and between an
+    the change of the mean action between consecutive observations, and between an
     observation and a copy perturbed by Gaussian noise of ``spatial_noise`` (in normalised
     units). They make the deterministic policy smooth without changing the env or its reward.
+    ``smoothness_norm`` measures a change: ``"squared"``, the sum of its squares (a jump
+    costs, the small steady moves of a policy holding its target hardly at all), or ``"l1"``,
+    the sum of its absolute values, in proportion to every move (what an evaluation's mean
+    ``|delta u|`` counts).
     """
 
     num_envs: int = 16
@@ -68,6 +78,7 @@ class OnPolicyConfig:
     temporal_smoothness: float = 0.03
     spatial_smoothness: float = 0.03
     spatial_noise: float = 0.05
+    smoothness_norm: str = "squared"
     complete_episodes: bool = False
     network: NetworkConfig = field(default_factory=NetworkConfig)
 
@@ -78,6 +89,11 @@ class OnPolicyConfig:
             raise ValueError("need 0 < gamma < 1 and 0 <= gae_lambda <= 1")
         if self.learning_rate <= 0.0 or self.max_grad_norm <= 0.0:
             raise ValueError("learning_rate and max_grad_norm must be positive")
+        if self.smoothness_norm not in SMOOTHNESS_NORMS:
+            raise ValueError(
+                f"smoothness_norm must be one of {sorted(SMOOTHNESS_NORMS)}, "
+                f"got {self.smoothness_norm!r}"
+            )
 
     @property
     def batch_size(self) -> int:
@@ -128,14 +144,15 @@ def smoothness_penalty(
     penalty = torch.zeros(())
     if config.temporal_smoothness == 0.0 and config.spatial_smoothness == 0.0:
         return penalty
+    size = SMOOTHNESS_NORMS[config.smoothness_norm]
     mean = model.actor(obs).mean
     if config.temporal_smoothness > 0.0:
         change = mean - model.actor(next_obs).mean
-        penalty = penalty + config.temporal_smoothness * change.pow(2).sum(-1).mean()
+        penalty = penalty + config.temporal_smoothness * size(change).sum(-1).mean()
     if config.spatial_smoothness > 0.0:
         nearby = obs + config.spatial_noise * torch.randn_like(obs)
         change = mean - model.actor(nearby).mean
-        penalty = penalty + config.spatial_smoothness * change.pow(2).sum(-1).mean()
+        penalty = penalty + config.spatial_smoothness * size(change).sum(-1).mean()
     return penalty
 
 

@@ -8,8 +8,9 @@ import pytest
 import torch
 
 import sim
+from agent.networks import ActorCritic, NetworkConfig
 from agent.normalization import RunningNormalizer
-from agent.onpolicy import gae
+from agent.onpolicy import OnPolicyConfig, gae, smoothness_penalty
 from agent.policy import load_policy
 from agent.sims import (
     C172_OBSERVATION_BOUNDS,
@@ -198,3 +199,33 @@ def test_config_rejects_unknown_settings_and_documents_the_horizon():
     with pytest.raises(ValueError, match="unknown algorithm"):
         make_config("dqn")
     assert make_config("a2c", gamma=0.99).horizon_s(agent_hz=10.0) == pytest.approx(10.0)
+
+
+@pytest.mark.parametrize(("norm", "size"), [("squared", torch.square), ("l1", torch.abs)])
+def test_caps_measures_the_change_of_the_mean_action_by_its_norm(norm, size):
+    torch.manual_seed(0)
+    model = ActorCritic(11, 4, NetworkConfig())
+    obs, next_obs = torch.randn(32, 11), torch.randn(32, 11)
+    config = OnPolicyConfig(temporal_smoothness=2.0, spatial_smoothness=0.0, smoothness_norm=norm)
+    change = model.actor(obs).mean - model.actor(next_obs).mean
+    expected = 2.0 * size(change).sum(-1).mean()
+    assert smoothness_penalty(model, obs, next_obs, config).item() == pytest.approx(expected.item())
+
+
+def test_l1_caps_weighs_small_changes_more_than_squared_caps():
+    torch.manual_seed(0)
+    model = ActorCritic(11, 4, NetworkConfig())
+    obs = torch.randn(32, 11)
+    next_obs = obs + 1e-3 * torch.randn(32, 11)  # a policy holding its target: small moves
+    penalties = {
+        norm: smoothness_penalty(
+            model, obs, next_obs, OnPolicyConfig(spatial_smoothness=0.0, smoothness_norm=norm)
+        ).item()
+        for norm in ("squared", "l1")
+    }
+    assert penalties["l1"] > 100 * penalties["squared"] > 0
+
+
+def test_an_unknown_smoothness_norm_is_refused():
+    with pytest.raises(ValueError, match="smoothness_norm must be one of"):
+        OnPolicyConfig(smoothness_norm="l2")
