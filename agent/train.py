@@ -47,7 +47,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from agent import maddpg
 from agent.governor import GovernedVectorEnv
 from agent.plots import plot_training
-from agent.sims import parse_agent_sim
+from agent.sims import AGENT_SIMS, parse_agent_sim
 from agent.trainer import ALGORITHMS, Trainer, load_checkpoint, make_config
 from bridge.cli import add_bus_arguments, bus_argv, open_bus_session, stop_on_signals
 from bridge.client import RemoteVectorEnv
@@ -77,7 +77,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--sim",
         default="c172",
         metavar="NAME[:VARIANT]",
-        help="sim and task variant to train on (default c172, on its 'hold-short' task; "
+        help="sim and task variant to train on (default c172, on its "
+        f"{AGENT_SIMS['c172'].train_variant!r} task, or any C172 task; "
         "drone: its 'random' spawn, or 'fixed-spawn'; swarm:exp1 ... swarm:exp10)",
     )
     parser.add_argument(

@@ -260,6 +260,14 @@ TASKS: dict[str, C172Task] = {
     "steps-short": C172Task(
         initial=_SEED_TASK_START, target_steps=TargetSteps(count=3), episode_s=240.0
     ),
+    # The same in S3's weather (moderate turbulence, 15 kt wind): a policy trained only in calm
+    # air, and made smooth, reacts too slowly to gusts and loses control in S3.
+    "steps-short-turbulent": C172Task(
+        initial=_SEED_TASK_START,
+        target_steps=TargetSteps(count=3),
+        weather=Weather(wind_speed_kts=15.0, turbulence="moderate"),
+        episode_s=240.0,
+    ),
 }
 
 
