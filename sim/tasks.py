@@ -236,6 +236,9 @@ _SEED_TASK_START = InitialConditions(
     pitch_jitter_deg=2.0,
 )
 
+# S3's weather: moderate Milspec turbulence with a 15 kt wind.
+_S3_WEATHER = Weather(wind_speed_kts=15.0, turbulence="moderate")
+
 TASKS: dict[str, C172Task] = {
     # The seed paper's task: hold 164 deg / 6000 ft, from random offsets, calm air.
     "hold": C172Task(initial=_SEED_TASK_START),
@@ -251,7 +254,7 @@ TASKS: dict[str, C172Task] = {
     "steps-turbulent": C172Task(
         initial=InitialConditions(altitude_jitter_ft=300.0, heading_jitter_deg=45.0),
         target_steps=TargetSteps(count=8),
-        weather=Weather(wind_speed_kts=15.0, turbulence="moderate"),
+        weather=_S3_WEATHER,
         episode_s=600.0,
     ),
     # The seed task in one-minute episodes: more starts per step of experience, for learning.
@@ -260,12 +263,11 @@ TASKS: dict[str, C172Task] = {
     "steps-short": C172Task(
         initial=_SEED_TASK_START, target_steps=TargetSteps(count=3), episode_s=240.0
     ),
-    # The same in S3's weather (moderate turbulence, 15 kt wind): a policy trained only in calm
-    # air, and made smooth, reacts too slowly to gusts and loses control in S3.
+    # The same in S3's weather, for learning to fly through gusts.
     "steps-short-turbulent": C172Task(
         initial=_SEED_TASK_START,
         target_steps=TargetSteps(count=3),
-        weather=Weather(wind_speed_kts=15.0, turbulence="moderate"),
+        weather=_S3_WEATHER,
         episode_s=240.0,
     ),
 }
