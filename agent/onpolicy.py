@@ -43,6 +43,7 @@ import torch
 
 from agent.networks import ActorCritic, NetworkConfig
 from agent.normalization import RunningNormalizer
+from sim.tasks import is_finite_number
 
 # How CAPS measures a change of the mean action, per action dimension (OnPolicyConfig).
 SMOOTHNESS_NORMS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
@@ -87,8 +88,15 @@ class OnPolicyConfig:
             raise ValueError("num_envs and n_steps must be >= 1")
         if not 0.0 < self.gamma < 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
             raise ValueError("need 0 < gamma < 1 and 0 <= gae_lambda <= 1")
-        if self.learning_rate <= 0.0 or self.max_grad_norm <= 0.0:
-            raise ValueError("learning_rate and max_grad_norm must be positive")
+        for name in ("learning_rate", "max_grad_norm"):
+            value = getattr(self, name)
+            if not (is_finite_number(value) and value > 0.0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        weights = ("ent_coef", "vf_coef", "temporal_smoothness", "spatial_smoothness")
+        for name in (*weights, "spatial_noise"):
+            value = getattr(self, name)
+            if not (is_finite_number(value) and value >= 0.0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if self.smoothness_norm not in SMOOTHNESS_NORMS:
             raise ValueError(
                 f"smoothness_norm must be one of {sorted(SMOOTHNESS_NORMS)}, "

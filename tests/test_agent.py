@@ -229,3 +229,20 @@ def test_l1_caps_weighs_small_changes_more_than_squared_caps():
 def test_an_unknown_smoothness_norm_is_refused():
     with pytest.raises(ValueError, match="smoothness_norm must be one of"):
         OnPolicyConfig(smoothness_norm="l2")
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("learning_rate", float("nan")),
+        ("max_grad_norm", float("inf")),
+        ("ent_coef", -0.01),
+        ("vf_coef", float("nan")),
+        ("temporal_smoothness", float("nan")),
+        ("spatial_smoothness", -1.0),
+        ("spatial_noise", float("inf")),
+    ],
+)
+def test_non_finite_or_negative_settings_are_refused(field, value):
+    with pytest.raises(ValueError, match=f"{field} must be a finite number"):
+        OnPolicyConfig(**{field: value})
