@@ -12,14 +12,21 @@ costs a training loop.
 2. **Training.** Real training: PPO (``agent.trainer.Trainer``, ``make_config("ppo",
    num_envs=--envs)``, the C172 observation bounds and progress shaping, torch on one thread)
    on a lockstep ``RemoteVectorEnv`` of ``--envs`` C172s hosted by a ``skybridge bridge
-   --sim c172:hold`` process. Rounds of ``--updates`` updates alternate: without a recorder,
-   and with the recorder that ``--record`` starts (``recordings.process.recording_process``:
-   ``skybridge record`` in a child process, started before the round, finished with SIGTERM
-   after it). A third variant in each round runs a subscriber process that receives the same
-   messages and does nothing with them: what the bus costs (the bridge builds and sends a
-   ``State`` per aircraft and step once anyone subscribes) apart from what recording them
-   costs. Reported: every round's env steps per second (rollouts and updates together), the
-   medians, and the median of the per-round ratios, so noise on a shared machine shows.
+   --sim c172:hold`` process, in three variants: without a recorder; with the recorder that
+   ``--record`` starts (``recordings.process.recording_process``: ``skybridge record`` in a
+   child process, started before the slot, finished with SIGTERM after it); and with a
+   subscriber process that receives the same messages and does nothing with them, which
+   splits what the bus costs (the bridge builds and sends a ``State`` per aircraft and step
+   once anyone subscribes) from what recording them costs. Each round runs every variant
+   once, in an order that rotates from round to round, and every variant trains ``--updates``
+   updates from the same point (weights, optimiser, random state, seeded resets of the envs),
+   so all do the very same work and a difference between them is the variant's alone; the
+   rotating order spreads any drift of the machine over all three instead of charging it to
+   the variant that always runs last. The bench checks that every slot ended with the same
+   weights (recording changes nothing the trainer sees).
+   Reported: every round's env steps per second (rollouts and updates together, the slot's
+   first reset left out), the medians, and the median of the per-round ratios, so noise on a
+   shared machine shows.
 
     python bench/recorder.py [--rates 25000 50000 max] [--seconds 4] [--envs 16] [--rounds 15]
                              [--updates 3]
@@ -28,6 +35,7 @@ costs a training loop.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import statistics
@@ -38,6 +46,7 @@ import time
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
+from typing import Any
 
 import torch
 import zenoh
@@ -159,15 +168,38 @@ def rate_run(router: str, rate: float, seconds: float, folder: Path) -> dict[str
     return result
 
 
+VARIANTS = ("without", "record", "null")
+
+
 def train_rate(trainer: Trainer, updates: int) -> float:
-    """Env steps per second over ``updates`` PPO updates (rollouts and updates together)."""
-    start_step, start = trainer.global_step, time.perf_counter()
-    trainer.train(start_step + updates * trainer.config.batch_size)
-    return (trainer.global_step - start_step) / (time.perf_counter() - start)
+    """Env steps per second over ``updates`` PPO updates (rollouts and updates together; the
+    first reset of the trainer's rollout collector is not counted)."""
+    done = len(trainer.history)
+    trainer.train(trainer.global_step + updates * trainer.config.batch_size)
+    records = trainer.history[done:]
+    return sum(trainer.config.batch_size for _ in records) / sum(
+        trainer.config.batch_size / r["steps_per_s"] for r in records
+    )
+
+
+@contextmanager
+def variant(name: str, router: str, session: zenoh.Session, path: Path) -> Iterator[Any]:
+    """The block runs ``without`` anything more on the bus, with ``--record``'s recorder
+    (yields its :class:`~recordings.process.RecorderProcess`) or with a ``null`` subscriber."""
+    if name == "without":
+        yield None
+    elif name == "null":
+        with null_subscriber(router, session):
+            yield None
+    else:
+        with recording_process(path, session, [f"--connect={router}"], PREFIX) as recorder:
+            yield recorder
 
 
 def training_run(router: str, n: int, rounds: int, updates: int, folder: Path) -> dict:
-    """Rounds of PPO training, alternately without a recorder and with ``--record``'s."""
+    """Rounds of PPO training: in each, every variant trains the same updates from the same
+    point (weights, optimiser, random state and the seeded resets of the envs), so each does
+    the very same work; the order of the variants rotates from round to round."""
     envs = RemoteVectorEnv("c172", n, connect=[router], bridges=["bench-rec"], discover_timeout=60)
     trainer = Trainer(
         envs,
@@ -178,18 +210,21 @@ def training_run(router: str, n: int, rounds: int, updates: int, folder: Path) -
         shaping=c172_progress,
     )
     train_rate(trainer, 1)  # warm up: the first reset, torch's first passes
-    rates: dict[str, list[float]] = {"without": [], "record": [], "null": []}
+    start = trainer.state_dict()
+    rates: dict[str, list[float]] = {name: [] for name in VARIANTS}
+    outcomes: set[tuple[float, ...]] = set()  # what each slot's training ended with
     written = dropped = 0
     for k in range(rounds):
-        rates["without"].append(train_rate(trainer, updates))
-        with null_subscriber(router, envs.bus.session):
-            rates["null"].append(train_rate(trainer, updates))
-        bus = [f"--connect={router}"]
-        with recording_process(folder / f"record-{k}.mcap", envs.bus.session, bus, PREFIX) as rec:
-            rates["record"].append(train_rate(trainer, updates))
-        summary = rec.close()
-        written, dropped = written + summary.written, dropped + summary.dropped
-        summary.path.unlink()
+        for name in VARIANTS[k % 3 :] + VARIANTS[: k % 3]:
+            slot = Trainer.from_state(copy.deepcopy(start), envs, shaping=c172_progress)
+            path = folder / f"record-{k}.mcap"
+            with variant(name, router, envs.bus.session, path) as recorder:
+                rates[name].append(train_rate(slot, updates))
+            if recorder is not None:
+                summary = recorder.close()
+                written, dropped = written + summary.written, dropped + summary.dropped
+                summary.path.unlink()
+            outcomes.add(tuple(p.sum().item() for p in slot.model.parameters()))
     envs.close()
     ratios = {
         name: [r / b for r, b in zip(rates[name], rates["without"], strict=True)]
@@ -203,6 +238,7 @@ def training_run(router: str, n: int, rounds: int, updates: int, folder: Path) -
         "written": written,
         "dropped": dropped,
         "batch": trainer.config.batch_size,
+        "identical": len(outcomes) == 1,
     }
 
 
@@ -246,8 +282,11 @@ def main() -> None:
         print(
             f"training: PPO (agent.trainer.Trainer) on a lockstep RemoteVectorEnv of "
             f"{args.envs} C172s, bridge in another process, torch on 1 thread; "
-            f"{args.rounds} alternating rounds x {args.updates} updates x {t['batch']} env steps"
+            f"{args.rounds} rounds x 3 variants (order rotating) x {args.updates} updates x "
+            f"{t['batch']} env steps, each from the same start"
         )
+        same = "the same" if t["identical"] else "DIFFERENT"
+        print(f"  every variant's training ended with {same} weights")
         print("  per round, env-steps/s: without | --record (ratio) | null subscriber (ratio)")
         for k, (base, rec, null) in enumerate(zip(*t["rates"].values(), strict=True)):
             print(

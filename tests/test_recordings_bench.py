@@ -32,6 +32,8 @@ def test_recorder_bench_reports_rates_drops_and_the_training_ratio():
         assert int(received) == int(written)  # every received message is in the file
         assert int(dropped) == 0
     assert "ratio with / without" in result.stdout
+    # every variant trained the same updates from the same start, and ended with the same weights
+    assert "every variant's training ended with the same weights" in result.stdout
     assert re.search(r"ratio null / without: \d\.\d{3}", result.stdout), result.stdout
     # --record's recorder (a child process) wrote the round's states, and dropped none
     recorded = re.search(
