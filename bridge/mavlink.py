@@ -19,9 +19,11 @@ VFR_HUD              4 Hz
 HOME_POSITION        0.5 Hz   where the vehicle was first seen in its current episode
 ==================== ======== ==============================================================
 
-The telemetry comes from the instances' ``State`` publications (and one ``get`` query when a
-vehicle appears); a paused or idle aircraft keeps streaming its last state. A GCS changes the
-rates with ``MAV_CMD_SET_MESSAGE_INTERVAL`` or ``REQUEST_DATA_STREAM``.
+The telemetry comes from the instances' ``State`` publications (and a ``get`` query when a
+vehicle appears, asked again every second until one is answered: a bridge too busy to answer
+in time must not leave an idle aircraft mute); a paused or idle aircraft keeps streaming its
+last state. A GCS changes the rates with ``MAV_CMD_SET_MESSAGE_INTERVAL`` or
+``REQUEST_DATA_STREAM``.
 
 QGroundControl's connect sequence is answered without timeouts: ``AUTOPILOT_VERSION``, the
 parameter protocol over :data:`PARAMETERS`, the mission protocol (``MISSION_COUNT`` 0), a NAK
@@ -134,6 +136,7 @@ UNSIGNED_ALLOWED = frozenset({mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_R
 FTP_NAK, FTP_ERR_FILE_NOT_FOUND = 129, 10  # MAVLink FTP opcode and error code
 MIN_INTERVAL_S = 0.01  # streams run at most at 100 Hz
 AGENT_LOST_S = 3.0  # an autopilot silent this long no longer flies its aircraft
+TELEMETRY_RETRY_S = 1.0  # a vehicle whose bridge did not answer its get asks again this often
 
 
 @dataclass(frozen=True)
@@ -195,6 +198,7 @@ class Vehicle:
     intervals: dict[int, float] = field(default_factory=lambda: dict(STREAMS))
     due: dict[int, float] = field(default_factory=dict)
     seq: int = 0  # the next MAVLink sequence number
+    fetch_due: float = 0.0  # when to ask its bridge for the telemetry, while it has none
 
     def update(self, telemetry: dict[str, Any], episode: int | None = None) -> None:
         self.telemetry = telemetry
@@ -289,6 +293,7 @@ class MavlinkAdapter:
         """Serve until :attr:`stop` is set."""
         while not self.stop.is_set():
             self._drain_bus()
+            self._fetch_missing_telemetry()
             self._receive()
             now = time.monotonic()
             wake = now + 0.05
@@ -322,13 +327,35 @@ class MavlinkAdapter:
         if sysid > 254:
             return  # MAVLink has 254 vehicle ids
         vehicle = Vehicle(sysid, *key)
-        now = time.monotonic()
-        vehicle.due = {msg_id: now for msg_id in vehicle.intervals}
-        query = (key[0], Keys(self.sim, key[0], self.prefix).instance_verb(key[1], "get"))
-        reply = self.bus.query_all([(*query, GetRequest())], GetReply, return_exceptions=True)[0]
-        if isinstance(reply, GetReply):
-            vehicle.update(reply.values[0])
+        vehicle.due = {msg_id: time.monotonic() for msg_id in vehicle.intervals}
+        self._fetch_telemetry([vehicle])
         self.vehicles[key] = vehicle
+
+    def _fetch_missing_telemetry(self) -> None:
+        """Ask again for the telemetry of the vehicles that have none and are due."""
+        now = time.monotonic()
+        missing = [v for v in self.vehicles.values() if not v.telemetry and v.fetch_due <= now]
+        if missing:
+            self._fetch_telemetry(missing)
+
+    def _fetch_telemetry(self, vehicles: list[Vehicle]) -> None:
+        """One ``get`` per vehicle, sent at once; a vehicle that gets no answer (its bridge
+        was too busy, or gone) asks again after :data:`TELEMETRY_RETRY_S`."""
+        calls = [
+            (
+                v.bridge,
+                Keys(self.sim, v.bridge, self.prefix).instance_verb(v.instance, "get"),
+                GetRequest(),
+            )
+            for v in vehicles
+        ]
+        replies = self.bus.query_all(calls, GetReply, return_exceptions=True)
+        retry = time.monotonic() + TELEMETRY_RETRY_S
+        for vehicle, reply in zip(vehicles, replies, strict=True):
+            if isinstance(reply, GetReply) and reply.values[0]:
+                vehicle.update(reply.values[0])
+            else:
+                vehicle.fetch_due = retry
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         state = decode(sample.payload.to_bytes(), State)

@@ -7,6 +7,8 @@ import contextlib
 import io
 import json
 import math
+import os
+import signal
 import socket
 import struct
 import subprocess
@@ -21,7 +23,7 @@ from rich.console import Console
 
 from agent.fly import Autopilot
 from agent.policy import load_policy
-from bridge.client import RemoteEnv
+from bridge.client import Bus, RemoteEnv
 from bridge.mavlink import (
     MODE_AUTOPILOT,
     MODE_MANUAL,
@@ -36,7 +38,7 @@ from bridge.monitor import table
 from bridge.session import open_session
 from sim.cli import main
 from sim.fdm import M_PER_FT as FT
-from tests.bus import wait_until
+from tests.bus import start_bridge_process, stop, wait_until
 
 SHIPPED_POLICY = Path(__file__).parents[1] / "agent" / "policies" / "c172.pt"
 
@@ -224,6 +226,40 @@ def test_answers_the_qgroundcontrol_connect_sequence(router_endpoint, hosted):
         receive(gcs, "HEARTBEAT", custom_mode=MODE_AUTOPILOT)
         assert vehicle.counts["denied"] == 6
         assert vehicle.counts["unsupported"] == 1
+
+
+def test_a_vehicle_whose_bridge_did_not_answer_gets_its_telemetry_later(router_endpoint):
+    """The adapter's ``get`` for an aircraft that appears while its bridge cannot answer (a
+    bridge process frozen with SIGSTOP for longer than the query's timeout) is asked again:
+    once the bridge runs, the idle lockstep aircraft, which publishes no ``State``, has its
+    telemetry and answers the request for AUTOPILOT_VERSION."""
+    bridge = start_bridge_process(router_endpoint, "frozen", 1, "--sim", "c172:hold")
+    with contextlib.ExitStack() as stack:
+        stack.callback(stop, bridge)
+        stack.callback(os.kill, bridge.pid, signal.SIGCONT)
+        session = open_session(connect=[router_endpoint])
+        stack.callback(session.close)
+        bus = Bus("c172", session=session)
+        stack.callback(bus.close)
+        assert wait_until(lambda: "frozen" in bus.alive(), timeout=30)  # serving queries
+        os.kill(bridge.pid, signal.SIGSTOP)
+        port = free_udp_port()
+        gcs = ground_station(port)
+        stack.callback(gcs.close)
+        adapter = MavlinkAdapter(session, f"udpout:127.0.0.1:{port}")
+        stack.callback(adapter.close)
+        serving = threading.Thread(target=adapter.run)
+        serving.start()
+        stack.callback(serving.join, 10.0)
+        stack.callback(adapter.stop.set)
+        assert wait_until(lambda: ("frozen", 0) in adapter.vehicles, timeout=10)
+        assert adapter.vehicles[("frozen", 0)].telemetry == {}  # the first get went unanswered
+        os.kill(bridge.pid, signal.SIGCONT)
+        assert wait_until(lambda: adapter.vehicles[("frozen", 0)].telemetry, timeout=10)
+        receive(gcs, "HEARTBEAT")  # the ground station learns where the vehicle is
+        ack = command(gcs, mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+        assert ack.result == mav.MAV_RESULT_ACCEPTED
+        receive(gcs, "AUTOPILOT_VERSION")
 
 
 def test_do_change_altitude_is_acknowledged_and_flown(router_endpoint, hosted):
