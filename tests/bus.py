@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Iterator
 
+import zenoh
+
+from bridge.mavlink import MavlinkAdapter
 from bridge.session import open_session
 
 
@@ -59,3 +65,19 @@ def sigterm_once_written(command: list[str], path, timeout: float = 60.0) -> tup
     finally:
         stop(process)
     return process.returncode, output
+
+
+@contextlib.contextmanager
+def serving_mavlink(
+    session: zenoh.Session, out: str, signing_key: bytes | None = None
+) -> Iterator[MavlinkAdapter]:
+    """A MAVLink adapter on ``session`` sending to ``out``, serving in a thread for the block."""
+    adapter = MavlinkAdapter(session, out, signing_key)
+    serving = threading.Thread(target=adapter.run)
+    serving.start()
+    try:
+        yield adapter
+    finally:
+        adapter.stop.set()
+        serving.join(10.0)
+        adapter.close()

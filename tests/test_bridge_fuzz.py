@@ -26,7 +26,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from bridge.mavlink import MavlinkAdapter, mavutil
+from bridge.mavlink import mavutil
 from bridge.protocol import (
     BRIDGE_VERBS,
     ERROR_CODES,
@@ -45,7 +45,7 @@ from bridge.server import Bridge
 from bridge.session import open_session
 from bridge.sims import SIMS
 from bridge.xpc import XpcServer
-from tests.bus import wait_until
+from tests.bus import serving_mavlink, wait_until
 
 SEED = 20261214
 PER_ENDPOINT = 10_000
@@ -444,12 +444,8 @@ def test_malformed_mavlink_datagrams_are_counted_and_change_nothing(fuzzed, rout
         gcs_sock.settimeout(5.0)
         session = open_session(connect=[router_endpoint])
         stack.callback(session.close)
-        adapter = MavlinkAdapter(session, f"udpout:127.0.0.1:{gcs_sock.getsockname()[1]}")
-        stack.callback(adapter.close)
-        running = threading.Thread(target=adapter.run)
-        running.start()
-        stack.callback(running.join, 10.0)
-        stack.callback(adapter.stop.set)
+        out = f"udpout:127.0.0.1:{gcs_sock.getsockname()[1]}"
+        adapter = stack.enter_context(serving_mavlink(session, out))
         # The vehicle speaks first (its heartbeat): that is the address to fuzz.
         _, vehicle_address = gcs_sock.recvfrom(1024)
         assert wait_until(lambda: len(adapter.vehicles) == COUNT, timeout=20)
@@ -487,10 +483,9 @@ def test_malformed_mavlink_datagrams_are_counted_and_change_nothing(fuzzed, rout
         )
         assert refused > PER_ENDPOINT // 2, label
         assert adapter.counts == counts, label  # no command, no bad handler call
-        assert running.is_alive(), label
         assert bridge_state(bridge, client) == before, label
-        # Still serving: a valid request is answered (resent: a truncated frame may have left
-        # the parser waiting for the rest of it).
+        # Still serving (its loop survived): a valid request is answered (resent: a truncated
+        # frame may have left the parser waiting for the rest of it).
         request = encoder.command_long_encode(1, 1, 512, 0, 148, 0, 0, 0, 0, 0, 0).pack(encoder)
         answered = False
         deadline = time.monotonic() + 10

@@ -29,7 +29,6 @@ from bridge.mavlink import (
     MODE_MANUAL,
     MODE_PAUSED,
     STREAMS,
-    MavlinkAdapter,
     mav,
     mavutil,
     read_signing_key,
@@ -38,7 +37,7 @@ from bridge.monitor import table
 from bridge.session import open_session
 from sim.cli import main
 from sim.fdm import M_PER_FT as FT
-from tests.bus import start_bridge_process, stop, wait_until
+from tests.bus import serving_mavlink, start_bridge_process, stop, wait_until
 
 SHIPPED_POLICY = Path(__file__).parents[1] / "agent" / "policies" / "c172.pt"
 
@@ -78,12 +77,8 @@ def flying(router_endpoint, hosted, signing_key=None, adapter=True):
         stack.callback(gcs.close)
         vehicle = None
         if adapter:
-            vehicle = MavlinkAdapter(session, f"udpout:127.0.0.1:{port}", signing_key)
-            stack.callback(vehicle.close)
-            serving = threading.Thread(target=vehicle.run)
-            serving.start()
-            stack.callback(serving.join, 10.0)
-            stack.callback(vehicle.stop.set)
+            out = f"udpout:127.0.0.1:{port}"
+            vehicle = stack.enter_context(serving_mavlink(session, out, signing_key))
         yield gcs, vehicle, autopilot, port
 
 
@@ -246,12 +241,7 @@ def test_a_vehicle_whose_bridge_did_not_answer_gets_its_telemetry_later(router_e
         port = free_udp_port()
         gcs = ground_station(port)
         stack.callback(gcs.close)
-        adapter = MavlinkAdapter(session, f"udpout:127.0.0.1:{port}")
-        stack.callback(adapter.close)
-        serving = threading.Thread(target=adapter.run)
-        serving.start()
-        stack.callback(serving.join, 10.0)
-        stack.callback(adapter.stop.set)
+        adapter = stack.enter_context(serving_mavlink(session, f"udpout:127.0.0.1:{port}"))
         assert wait_until(lambda: ("frozen", 0) in adapter.vehicles, timeout=10)
         assert adapter.vehicles[("frozen", 0)].telemetry == {}  # the first get went unanswered
         os.kill(bridge.pid, signal.SIGCONT)
