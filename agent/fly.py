@@ -38,6 +38,7 @@ from bridge.protocol import (
     Control,
     ProtocolError,
     State,
+    States,
     decode,
     encode,
 )
@@ -152,14 +153,14 @@ class Autopilot:
         states: queue.Queue[State] = queue.Queue(maxsize=1)
 
         def latest(sample: zenoh.Sample) -> None:
-            state = decode(sample.payload.to_bytes(), State)
-            with contextlib.suppress(queue.Empty):
-                states.get_nowait()  # only the newest state matters
-            states.put_nowait(state)
+            for state in decode(sample.payload.to_bytes(), States).states:
+                if state.instance != self.instance:
+                    continue
+                with contextlib.suppress(queue.Empty):
+                    states.get_nowait()  # only the newest state matters
+                states.put_nowait(state)
 
-        subscriber = self.session.declare_subscriber(
-            keys.instance_verb(self.instance, "state"), latest
-        )
+        subscriber = self.session.declare_subscriber(keys.verb("state"), latest)
         control = self.session.declare_publisher(keys.instance_verb(self.instance, "ctrl"))
         deadline = None if duration_s is None else time.monotonic() + duration_s
         sent, retargeted = 0, False

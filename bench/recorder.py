@@ -1,8 +1,9 @@
 """The MCAP recorder under load: sustained message rate without drops, and what recording
 costs a training loop.
 
-1. **Rate.** A publisher process sends real C172 ``State`` records (``C172Env.telemetry()``,
-   about 1 KB of JSON each) on 16 instance keys, through an embedded router in this process,
+1. **Rate.** A publisher process sends ``States`` messages of one real C172 ``State`` each
+   (``C172Env.telemetry()``, about 1 KB of JSON) on the ``state`` keys of 16 bridges, through
+   an embedded router in this process,
    at each offered rate for ``--seconds`` (``max``: as fast as it can). The recorder
    (:class:`recordings.recorder.Recorder`, what ``skybridge record`` runs, Foxglove channels
    included) runs in this process and writes a real zstd MCAP file. Reported: what was sent,
@@ -16,15 +17,15 @@ costs a training loop.
    ``--record`` starts (``recordings.process.recording_process``: ``skybridge record`` in a
    child process, started before the slot, finished with SIGTERM after it); and with a
    subscriber process that receives the same messages and does nothing with them, which
-   splits what the bus costs (the bridge builds and sends a ``State`` per aircraft and step
-   once anyone subscribes) from what recording them costs. Each round runs every variant
-   once, in an order that rotates from round to round, and every variant trains ``--updates``
-   updates from the same point (weights, optimiser, random state, seeded resets of the envs),
-   so all do the very same work and a difference between them is the variant's alone; the
-   rotating order spreads any drift of the machine over all three instead of charging it to
-   the variant that always runs last. The bench checks that every slot ended with the same
-   weights (recording changes nothing the trainer sees).
-   Reported: every round's env steps per second (rollouts and updates together, the slot's
+   splits what the bus costs (the bridge builds a ``State`` per aircraft and step, and sends
+   them in one ``States`` message per step, once anyone subscribes) from what recording them
+   costs. Each round runs every variant once, in an order that rotates from round to round,
+   and every variant trains ``--updates`` updates from the same point (weights, optimiser,
+   random state, seeded resets of the envs), so all do the very same work and a difference
+   between them is the variant's alone; the rotating order spreads any drift of the machine
+   over all three instead of charging it to the variant that always runs last. The bench
+   checks that every slot ended with the same weights (recording changes nothing the trainer
+   sees). Reported: every round's env steps per second (rollouts and updates together, the slot's
    first reset left out), the medians, and the median of the per-round ratios, so noise on a
    shared machine shows.
 
@@ -65,14 +66,14 @@ KEYS = 16
 PUBLISHER = """
 import json, sys, time
 import zenoh
-from bridge.protocol import State, encode
+from bridge.protocol import State, States, encode
 from bridge.session import open_session
 from sim.c172 import C172Env
 
 router, rate, seconds, keys = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
 env = C172Env("hold"); env.reset(seed=0); telemetry = env.telemetry(); env.close()
 session = open_session(connect=[router])
-pubs = [session.declare_publisher(f"skybridge/c172/bench/{i}/state",
+pubs = [session.declare_publisher(f"skybridge/c172/bench-{i}/state",
         congestion_control=zenoh.CongestionControl.BLOCK) for i in range(keys)]
 while not all(p.matching_status.matching for p in pubs):
     time.sleep(0.01)
@@ -83,12 +84,14 @@ while (elapsed := time.perf_counter() - start) < seconds:
     while sent < due:
         i = sent % keys
         telemetry["time_s"] = (sent // keys) * 0.1
-        pubs[i].put(encode(State("bench", i, 1, sent // keys, False, time.time_ns(), telemetry)))
+        state = State(f"bench-{i}", 0, 1, sent // keys, False, time.time_ns(), telemetry)
+        pubs[i].put(encode(States(f"bench-{i}", time.time_ns(), [state])))
         sent += 1
     if rate > 0:
         time.sleep(0.0005)
-print(json.dumps({"sent": sent, "seconds": time.perf_counter() - start, "bytes": len(encode(
-    State("bench", 0, 1, 0, False, time.time_ns(), telemetry)))}))
+state = State("bench-0", 0, 1, 0, False, time.time_ns(), telemetry)
+size = len(encode(States("bench-0", time.time_ns(), [state])))
+print(json.dumps({"sent": sent, "seconds": time.perf_counter() - start, "bytes": size}))
 session.close()
 """
 # Receives everything under the prefix and does nothing with it; says "ready" on stdout once
@@ -261,7 +264,7 @@ def main() -> None:
         router = open_session("router", connect=[], listen=[args.router])
         stack.callback(router.close)
         print(
-            f"recorder: State messages on {KEYS} keys, publisher in another process, embedded "
+            f"recorder: one-State messages on {KEYS} keys, publisher in another process, embedded "
             f"router, TCP loopback, {os.cpu_count()} cores, {args.seconds:g} s per rate"
         )
         header = ("offered/s", "sent/s", "received", "written", "dropped", "lost", "drain s")

@@ -19,7 +19,7 @@ VFR_HUD              4 Hz
 HOME_POSITION        0.5 Hz   where the vehicle was first seen in its current episode
 ==================== ======== ==============================================================
 
-The telemetry comes from the instances' ``State`` publications (and a ``get`` query when a
+The telemetry comes from the bridges' ``States`` publications (and a ``get`` query when a
 vehicle appears, asked again every second until one is answered: a bridge too busy to answer
 in time must not leave an idle aircraft mute); a paused or idle aircraft keeps streaming its
 last state. A GCS changes the rates with ``MAV_CMD_SET_MESSAGE_INTERVAL`` or
@@ -77,7 +77,7 @@ from bridge.protocol import (
     PauseRequest,
     ProtocolError,
     ServiceKeys,
-    State,
+    States,
     decode,
     encode,
 )
@@ -260,9 +260,7 @@ class MavlinkAdapter:
             session.liveliness().declare_subscriber(
                 agents.base, lambda s: self._inbox.put(("agent", s)), history=True
             ),
-            session.declare_subscriber(
-                keys.instance_verb("*", "state"), lambda s: self._inbox.put(("state", s))
-            ),
+            session.declare_subscriber(keys.verb("state"), lambda s: self._inbox.put(("state", s))),
             session.declare_subscriber(
                 keys.instance_verb("*", "event"), lambda s: self._inbox.put(("event", s))
             ),
@@ -358,11 +356,11 @@ class MavlinkAdapter:
                 vehicle.fetch_due = retry
 
     def _on_state(self, sample: zenoh.Sample) -> None:
-        state = decode(sample.payload.to_bytes(), State)
-        vehicle = self.vehicles.get((state.bridge, state.instance))
-        if vehicle is not None:
-            vehicle.update(state.telemetry, state.episode)
-            vehicle.paused = state.paused
+        for state in decode(sample.payload.to_bytes(), States).states:
+            vehicle = self.vehicles.get((state.bridge, state.instance))
+            if vehicle is not None:
+                vehicle.update(state.telemetry, state.episode)
+                vehicle.paused = state.paused
 
     def _on_event(self, sample: zenoh.Sample) -> None:
         event = decode(sample.payload.to_bytes(), Event)

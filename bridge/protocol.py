@@ -14,10 +14,11 @@ Key layout under a prefix (default ``skybridge``), for a bridge named ``B`` host
                                   (the swarm) steps with step_agents and names its agents'
                                   spaces on agents
     <prefix>/S/B/diagnostics      publication: counters (dropped ctrl puts, rejected queries)
+    <prefix>/S/B/state            publication: the telemetry of the instances each query (or
+                                  real-time tick) moved, one States message for all of them
     <prefix>/S/B/<i>              liveliness token of instance i (0-based)
     <prefix>/S/B/<i>/<verb>       queries for instance i alone: step, reset, pause, get, set,
                                   target, step_agents
-    <prefix>/S/B/<i>/state        publication: instance i's telemetry after every step
     <prefix>/S/B/<i>/event        publication: episode start / end, target change, pause, pose
     <prefix>/S/B/<i>/ctrl         subscription: real-time controls for instance i (latest wins)
 
@@ -48,10 +49,11 @@ from typing import Annotated, Any, Literal, TypeVar
 import msgspec
 from msgspec import Meta, Struct
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 DEFAULT_PREFIX = "skybridge"
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 MAX_PAYLOAD_BYTES = 1 << 20
+STATES_PER_MESSAGE = 256  # about 1 KB each: far inside MAX_PAYLOAD_BYTES
 
 # JSON has no NaN or Inf literals; the bounds also reject overflowing literals such as 1e999.
 Finite = Annotated[float, Meta(ge=-1e15, le=1e15)]
@@ -237,7 +239,8 @@ class BridgeInfo(Message):
 
 
 class State(Message):
-    """An instance's telemetry record, published on its ``state`` key after every step."""
+    """An instance's telemetry record after a step, reset or pose, as :class:`States` carries
+    it."""
 
     bridge: str
     instance: int
@@ -246,6 +249,19 @@ class State(Message):
     paused: bool
     stamp_ns: int
     telemetry: dict[str, Any]
+
+
+class States(Message):
+    """Published on a bridge's ``state`` key: the ``State`` of every instance that one query
+    (or one real-time tick) moved, in the order they moved (a bridge of more than
+    :data:`STATES_PER_MESSAGE` instances splits them over several messages). One message per
+    bridge and step, not one per instance: on a training bus that steps 16 aircraft thousands
+    of times a second, every message costs each subscriber (the recorder, the MAVLink adapter)
+    far more than its bytes do."""
+
+    bridge: str
+    stamp_ns: int
+    states: list[State]
 
 
 EventKind = Literal["episode_start", "episode_end", "target_change", "pause", "resume", "pose"]
@@ -357,6 +373,7 @@ MESSAGES: tuple[type[Message], ...] = (
     AgentsStepReply,
     AgentsInfo,
     State,
+    States,
     Event,
     Diagnostics,
     AgentTarget,
@@ -460,7 +477,7 @@ class Keys:
         return f"{self.prefix}/{self.sim}/{self.bridge}"
 
     def verb(self, verb: str) -> str:
-        """A batch query key (``step``, ``reset``, ... ``info``) or ``diagnostics``."""
+        """A batch query key (``step``, ``reset``, ... ``info``), ``diagnostics`` or ``state``."""
         return f"{self.base}/{verb}"
 
     def instance(self, index: int) -> str:
@@ -468,7 +485,7 @@ class Keys:
         return f"{self.base}/{index}"
 
     def instance_verb(self, index: int, verb: str) -> str:
-        """One instance's query key, or its ``state`` / ``event`` / ``ctrl`` key."""
+        """One instance's query key, or its ``event`` / ``ctrl`` key."""
         return f"{self.base}/{index}/{verb}"
 
 

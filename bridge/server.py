@@ -2,17 +2,19 @@
 
 Lockstep (the default) is pause-per-step: an instance moves exactly one agent step per step
 query and never in between. Real time free-runs every unpaused instance at ``speed`` times the
-wall clock on the latest control put on its ``ctrl`` key. Either way every step publishes the
-instance's telemetry on its ``state`` key (when anyone subscribes to it).
+wall clock on the latest control put on its ``ctrl`` key. Either way the telemetry of the
+instances a query (or a real-time tick) moved goes out on the bridge's ``state`` key, in one
+``States`` message (when anyone subscribes to it).
 
-Publications cost the training loop nothing they need not. A query's ``State`` and ``Event``
-messages are built while it is served (the telemetry as it is then), but encoded and put only
-after its reply has gone: a lockstep client gets its observations first and computes its next
-actions while the bridge publishes, on the other core, instead of waiting for the puts and the
-Zenoh transmission they wake. The order of one instance's messages is kept, and every message
-of a query is on the bus before the next query is served. ``State`` records are built only for
-instances whose ``state`` key has a subscriber (the publisher's matching status); the puts use
-Zenoh's default batching (``express=True`` costs a send per message, several times more).
+Publications cost the training loop nothing they need not. A query's ``State`` records and
+``Event`` messages are built while it is served (the telemetry as it is then), but encoded and
+put only after its reply has gone: a lockstep client gets its observations first and computes
+its next actions while the bridge publishes, on the other core, instead of waiting for the puts
+and the Zenoh transmission they wake. The order of one instance's messages is kept (the events
+before its state, the ``States`` message, the events after it), and every message of a query is
+on the bus before the next query is served. ``State`` records are built only while the
+``state`` key has a subscriber (the publisher's matching status); the puts use Zenoh's default
+batching (``express=True`` costs a send per message, several times more).
 
 A multi-agent sim (a PettingZoo ``ParallelEnv``, :attr:`SimSpec.agents` set) is lockstep only
 and steps with ``step_agents`` (every agent's action in, every agent's observation, reward and
@@ -38,6 +40,7 @@ import zenoh
 from bridge.protocol import (
     PROTOCOL_VERSION,
     REQUESTS,
+    STATES_PER_MESSAGE,
     AgentsInfo,
     AgentsStepReply,
     AgentsStepRequest,
@@ -60,6 +63,7 @@ from bridge.protocol import (
     SetTargetRequest,
     SpaceSpec,
     State,
+    States,
     StepReply,
     StepRequest,
     decode,
@@ -144,9 +148,13 @@ class Bridge:
         self._counts = {"served": 0, "rejected": 0, "ctrl_ok": 0, "ctrl_dropped": 0}
         self._last_error = ""
         self._busy_s = 0.0
-        self._listened = [False] * count
-        # (publisher, message) built by the query being served, put after its reply.
-        self._outbox: list[tuple[zenoh.Publisher, State | Event]] = []
+        self._listened = False  # whether the state key has a subscriber
+        # What the query being served publishes, put after its reply: the events that come
+        # before their instance's state, the states, and the events that follow one.
+        self._events_before: list[Event] = []
+        self._states: list[State] = []
+        self._events_after: list[Event] = []
+        self._stated: set[int] = set()  # the instances in self._states
         self._inbox: queue.SimpleQueue[zenoh.Query | None] = queue.SimpleQueue()
         self._declared: list[Any] = []
         self._tokens: list[Any] = []
@@ -156,22 +164,18 @@ class Bridge:
     def start(self) -> None:
         """Declare everything on the bus and start serving."""
         s, keys = self.session, self.keys
-        self._state_pubs = [
-            s.declare_publisher(keys.instance_verb(i, "state"), encoding=_JSON)
-            for i in range(self.count)
-        ]
+        self._state_pub = s.declare_publisher(keys.verb("state"), encoding=_JSON)
         self._event_pubs = [
             s.declare_publisher(keys.instance_verb(i, "event"), encoding=_JSON)
             for i in range(self.count)
         ]
-        for i, pub in enumerate(self._state_pubs):
-            self._listened[i] = pub.matching_status.matching
-            self._declared.append(pub.declare_matching_listener(self._on_matching(i)))
+        self._listened = self._state_pub.matching_status.matching
+        self._declared.append(self._state_pub.declare_matching_listener(self._on_matching))
         self._diagnostics_pub = s.declare_publisher(keys.verb("diagnostics"), encoding=_JSON)
         self._declared += [
             s.declare_queryable(f"{keys.base}/**", self._inbox.put),
             s.declare_subscriber(keys.instance_verb("*", "ctrl"), self._on_ctrl),
-            *self._state_pubs,
+            self._state_pub,
             *self._event_pubs,
             self._diagnostics_pub,
         ]
@@ -493,7 +497,7 @@ class Bridge:
 
     def _publish_state(self, i: int) -> None:
         """Queue instance ``i``'s ``State`` as it is now (caller holds the lock)."""
-        if not self._listened[i]:
+        if not self._listened:
             return  # nobody subscribes: skip building the record
         state = State(
             self.keys.bridge,
@@ -504,26 +508,31 @@ class Bridge:
             time.time_ns(),
             self.spec.telemetry(self.envs[i]),
         )
-        self._outbox.append((self._state_pubs[i], state))
+        self._states.append(state)
+        self._stated.add(i)
 
     def _publish_event(self, i: int, kind: EventKind, detail: str = "") -> None:
         """Queue an ``Event`` of instance ``i`` (caller holds the lock)."""
         event = Event(
             self.keys.bridge, i, self._episodes[i], self._steps[i], time.time_ns(), kind, detail
         )
-        self._outbox.append((self._event_pubs[i], event))
+        (self._events_after if i in self._stated else self._events_before).append(event)
 
     def _send_outbox(self) -> None:
-        """Encode and put the queued messages in their order (caller holds the lock)."""
-        outbox, self._outbox = self._outbox, []
-        for publisher, message in outbox:
-            publisher.put(encode(message))
+        """Encode and put what the query queued, in order (caller holds the lock)."""
+        before, states, after = self._events_before, self._states, self._events_after
+        self._events_before, self._states, self._events_after = [], [], []
+        self._stated.clear()
+        for event in before:
+            self._event_pubs[event.instance].put(encode(event))
+        for start in range(0, len(states), STATES_PER_MESSAGE):
+            batch = states[start : start + STATES_PER_MESSAGE]
+            self._state_pub.put(encode(States(self.keys.bridge, time.time_ns(), batch)))
+        for event in after:
+            self._event_pubs[event.instance].put(encode(event))
 
-    def _on_matching(self, i: int):
-        def update(status: zenoh.MatchingStatus) -> None:
-            self._listened[i] = status.matching
-
-        return update
+    def _on_matching(self, status: zenoh.MatchingStatus) -> None:
+        self._listened = status.matching
 
     # -- real time ------------------------------------------------------------------------------
 

@@ -13,14 +13,14 @@ from bridge.protocol import (
     Diagnostics,
     Event,
     Message,
-    State,
+    States,
     TrainingMetrics,
     json_schema,
 )
 
 # A bus key's message type, by its last chunk (see the key layout in bridge/protocol.py).
 TYPES_BY_LEAF: dict[str, type[Message]] = {
-    "state": State,
+    "state": States,
     "event": Event,
     "diagnostics": Diagnostics,
     "ctrl": Control,

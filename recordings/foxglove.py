@@ -22,7 +22,7 @@ from typing import Annotated, Any
 import msgspec
 from msgspec import Meta, Struct
 
-from bridge.protocol import Event, State
+from bridge.protocol import Event, State, States
 
 FT_TO_M = 0.3048
 EARTH_RADIUS_M = 6_371_008.8
@@ -196,6 +196,12 @@ def aircraft_of(key: str) -> str:
     return "/".join(key.split("/")[-4:-1])
 
 
+def aircraft_of_state(key: str, state: State) -> str:
+    """``<sim>/<bridge>/<i>`` of a ``State`` that came in a ``States`` message on the bridge key
+    ``<prefix>/<sim>/<bridge>/state``."""
+    return "/".join([*key.split("/")[-3:-1], str(state.instance)])
+
+
 def orientation(heading_deg: float, pitch_deg: float, roll_deg: float) -> Quaternion:
     """The attitude as a quaternion of the aircraft's x-forward, y-left, z-up frame in ENU:
     yaw (counter-clockwise from east), then pitch (nose up), then roll (right wing down)."""
@@ -247,7 +253,7 @@ class _Aircraft:
 
 @dataclass
 class Deriver:
-    """Turns raw ``State`` and ``Event`` payloads into well-known messages.
+    """Turns raw ``States`` and ``Event`` payloads into well-known messages.
 
     Location and transform go out at most ``hz`` times per simulated second per aircraft (by
     the telemetry's ``time_s``, or the message's ``stamp_ns`` without it), so a lockstep flight
@@ -276,9 +282,14 @@ class Deriver:
         craft.last_fix_s, craft.last_fix_ns = clock, now
         return True
 
+    def states(self, key: str, message: States) -> list[Derived]:
+        """What the ``States`` message on ``key`` derives, aircraft by aircraft."""
+        return [d for state in message.states for d in self.state(key, state)]
+
     def state(self, key: str, state: State) -> list[Derived]:
+        """What one ``State`` of the ``States`` message on ``key`` derives."""
         t = state.telemetry
-        name = aircraft_of(key)
+        name = aircraft_of_state(key, state)
         craft = self._aircraft.get(name)
         if craft is None:
             if "latitude_deg" not in t:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -16,8 +17,8 @@ matplotlib.use("Agg")  # headless: never needs a display
 import matplotlib.pyplot as plt
 import numpy as np
 
-from bridge.protocol import Event, ProtocolError, State, decode
-from recordings.foxglove import aircraft_of
+from bridge.protocol import Event, ProtocolError, States, decode
+from recordings.foxglove import aircraft_of_state
 from recordings.reader import RecordingError, is_bus, iter_messages, open_recording, summary
 
 SERIES = (
@@ -45,51 +46,54 @@ class Track:
     ends: list[tuple[float, str]] = field(default_factory=list)
 
 
-def aircraft_in(path: str | Path) -> list[str]:
-    """The aircraft (``sim/bridge/instance``) with ``State`` channels in a recording."""
-    with open_recording(path) as reader:
-        return sorted(
-            aircraft_of(channel.topic)
-            for channel in summary(reader).channels.values()
-            if is_bus(channel) and channel.metadata.get("schema") == "State"
-        )
-
-
 def read_track(path: str | Path, aircraft: str | None = None) -> Track:
-    """The telemetry and episode events of ``aircraft`` (by default the first one)."""
+    """The telemetry and episode events of ``aircraft`` (``sim/bridge/instance``; by default
+    the lowest-numbered aircraft in the first ``States`` message of the first bridge by key)."""
     with open_recording(path) as reader:
         found = summary(reader)
-        states = {
-            aircraft_of(c.topic): c.topic
+        topics = sorted(
+            c.topic
             for c in found.channels.values()
-            if is_bus(c) and c.metadata.get("schema") == "State"
-        }
-        if not states:
-            raise RecordingError(f"{path}: no State channel to plot")
-        name = aircraft or min(states)
-        if name not in states:
-            raise RecordingError(f"{path}: no aircraft {name!r}; it has {sorted(states)}")
-        state_topic = states[name]
-        event_topic = state_topic.rsplit("/", 1)[0] + "/event"
+            if is_bus(c) and c.metadata.get("schema") == "States"
+        )
+        if not topics:
+            raise RecordingError(f"{path}: no States channel to plot")
         start = found.statistics.message_start_time if found.statistics else 0
-        track = Track(name)
-        for _, channel, message in iter_messages(reader, [state_topic, event_topic]):
-            at = (message.log_time - start) / 1e9
-            if channel.topic == state_topic:
-                _add_state(track, at, message.data)
-            else:
-                _add_event(track, at, message.data)
+        seen: set[str] = set()
+        points: list[tuple[float, dict[str, Any]]] = []
+        event_topic = ""
+        for _, channel, message in iter_messages(reader, topics):
+            try:
+                states = decode(message.data, States).states
+            except ProtocolError:
+                continue  # damaged: leave it out
+            names = {aircraft_of_state(channel.topic, s): s for s in states}
+            seen.update(names)
+            if aircraft is None and names and channel.topic == topics[0]:
+                aircraft = min(names, key=lambda name: int(name.rsplit("/", 1)[1]))
+            if aircraft in names:
+                points.append(((message.log_time - start) / 1e9, names[aircraft].telemetry))
+                instance = names[aircraft].instance
+                event_topic = f"{channel.topic.rsplit('/', 1)[0]}/{instance}/event"
+        if aircraft is None:
+            raise RecordingError(f"{path}: no valid States message to plot")
+        if aircraft not in seen:
+            raise RecordingError(f"{path}: no aircraft {aircraft!r}; it has {sorted(seen)}")
+        track = Track(aircraft)
+        for at, telemetry in points:
+            _add_state(track, at, telemetry)
+        for _, _, message in iter_messages(reader, [event_topic]):
+            _add_event(track, (message.log_time - start) / 1e9, message.data)
     if not track.time_s:
-        raise RecordingError(f"{path}: no valid State message for {name}")
+        raise RecordingError(f"{path}: no valid State message for {aircraft}")
     return track
 
 
-def _add_state(track: Track, at: float, payload: bytes) -> None:
+def _add_state(track: Track, at: float, telemetry: dict[str, Any]) -> None:
     try:
-        telemetry = decode(payload, State).telemetry
         row = [float(telemetry[k]) for k in SERIES]
-    except (ProtocolError, KeyError, TypeError, ValueError):
-        return  # not a C172 record, or damaged: leave it out
+    except (KeyError, TypeError, ValueError):
+        return  # not a C172 record: leave it out
     track.time_s.append(at)
     for key, value in zip(SERIES, row, strict=True):
         track.values[key].append(value)

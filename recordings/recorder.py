@@ -15,18 +15,18 @@ unfinished file into a valid one. :meth:`Recorder.close` (the CLI calls it on SI
 Ctrl-C) finishes the file with its summary and index. Files rotate by size or by duration
 (``NAME-000.mcap``, ``NAME-001.mcap``, ... when either limit is set).
 
-Beside the raw channels go Foxglove well-known messages derived from ``State`` and ``Event``
+Beside the raw channels go Foxglove well-known messages derived from ``States`` and ``Event``
 (:mod:`recordings.foxglove`), so Foxglove Studio shows the flight with no setup.
 
 The subscriber callback only stamps the sample and queues it; a writer thread does the rest.
 What the queue cannot hold (``max_queue`` samples) is dropped and counted, never blocked on.
 While samples keep coming the writer drains the queue every 20 ms instead of waking for each
-one (see :meth:`Recorder._run`): on a training bus that publishes a ``State`` per aircraft and
+one (see :meth:`Recorder._run`): on a training bus that publishes a ``States`` per bridge and
 step, per-sample wake-ups cost more CPU than the writing does.
 
 Zenoh's ``*`` and ``**`` never match a chunk that starts with ``@``: to record such keys, name
 them in ``keys`` explicitly. Lockstep ``step`` / ``reset`` queries are request and reply, not
-publications, so a recorder never sees them; the ``State`` published after every step carries
+publications, so a recorder never sees them; the ``States`` published after every step carries
 the flight, and ``Event`` its episodes.
 
 ``recording(session, path)`` records ``session``'s bus for the duration of a block, in this
@@ -59,7 +59,7 @@ from bridge.protocol import (
     PROTOCOL_VERSION,
     Event,
     ProtocolError,
-    State,
+    States,
     check_prefix,
     decode,
 )
@@ -387,8 +387,8 @@ class Recorder:
             self._derive(key, message, log_time)
 
     def _derive(self, key: str, message: Any, log_time: int) -> None:
-        if isinstance(message, State):
-            derived = self._deriver.state(key, message)
+        if isinstance(message, States):
+            derived = self._deriver.states(key, message)
         elif isinstance(message, Event):
             derived = self._deriver.event(key, message)
         else:

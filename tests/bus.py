@@ -9,11 +9,12 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import zenoh
 
 from bridge.mavlink import MavlinkAdapter
+from bridge.protocol import Keys, State, States, decode
 from bridge.session import open_session
 
 
@@ -44,6 +45,19 @@ def stop(process: subprocess.Popen) -> None:
         except subprocess.TimeoutExpired:
             process.kill()
             process.wait()
+
+
+def subscribe_states(
+    session: zenoh.Session, keys: Keys, instance: int, put: Callable[[State], None]
+) -> zenoh.Subscriber:
+    """Subscribe to the bridge's ``state`` key; hand each ``State`` of ``instance`` to ``put``."""
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        for state in decode(sample.payload.to_bytes(), States).states:
+            if state.instance == instance:
+                put(state)
+
+    return session.declare_subscriber(keys.verb("state"), on_sample)
 
 
 def wait_until(predicate, timeout: float = 10.0, interval: float = 0.02) -> bool:

@@ -14,7 +14,7 @@ import sim
 from bridge.client import BridgeError, BridgeRejected, RemoteEnv, RemoteVectorEnv
 from bridge.protocol import Control, Diagnostics, Event, Keys, State, decode, encode
 from bridge.session import open_session
-from tests.bus import wait_until
+from tests.bus import subscribe_states, wait_until
 
 SHORT_EPISODES_S = 3.0
 
@@ -110,9 +110,7 @@ def test_realtime_runs_at_the_commanded_speed_and_takes_controls(router_endpoint
     session = open_session(connect=[router_endpoint])
     states: queue.Queue[State] = queue.Queue()
     keys = Keys("c172", "rt")
-    sub = session.declare_subscriber(
-        keys.instance_verb(0, "state"), lambda s: states.put(decode(s.payload.to_bytes(), State))
-    )
+    sub = subscribe_states(session, keys, 0, states.put)
     first = states.get(timeout=5)
     while not states.empty():
         first = states.get()

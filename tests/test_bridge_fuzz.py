@@ -232,7 +232,7 @@ QUERY_ENDPOINTS = [
     (KEYS.verb("nonsense"), "step"),
     (KEYS.instance_verb(COUNT, "step"), "step"),
     (f"{KEYS.base}/0/1/step", "step"),
-    (KEYS.instance_verb(0, "state"), "get"),
+    (KEYS.verb("state"), "get"),
 ]
 
 

@@ -33,7 +33,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from agent.service import MODE_VARIABLE
-from bridge.protocol import AgentKeys, AgentStatus, Keys, ServiceKeys, State, decode
+from bridge.protocol import AgentKeys, AgentStatus, Keys, ServiceKeys, States, decode
 from bridge.sims import parse_sim
 from recordings.reader import iter_messages, open_recording
 from sim.cli import build_parser
@@ -430,8 +430,8 @@ def test_every_compose_service_runs_locally_end_to_end(tmp_path):
     states, statuses = [], []
     with open_recording(recording) as reader:  # finished: footer, summary and index
         for _, channel, message in iter_messages(reader):
-            if channel.topic == "skybridge/c172/c172/0/state":
-                states.append(decode(message.data, State))
+            if channel.topic == "skybridge/c172/c172/state":
+                states += [s for s in decode(message.data, States).states if s.instance == 0]
             elif channel.topic == "skybridge/agent/agent/status":
                 statuses.append(decode(message.data, AgentStatus))
     assert len(states) > FLIGHT_S * 10 / 2  # 10 Hz in real time, with a margin

@@ -22,9 +22,9 @@ from agent.normalization import RunningNormalizer
 from agent.onpolicy import OnPolicyConfig, RolloutCollector
 from agent.trainer import load_checkpoint
 from bridge.client import RemoteVectorEnv
-from bridge.protocol import Keys, State, decode
+from bridge.protocol import Keys, State
 from bridge.session import open_session
-from tests.bus import start_bridge_process, stop, wait_until
+from tests.bus import start_bridge_process, stop, subscribe_states, wait_until
 from tests.test_agent_service import skybridge
 
 TRAIN_FAST = ["--set", "n_steps=16", "--set", "minibatch_size=16", "--set", "epochs=1"]
@@ -72,10 +72,7 @@ def test_kill_9_of_a_bridge_during_training_is_waited_out_with_an_exact_step_cou
     bridges = {name: start_bridge_process(router_endpoint, name, 2) for name in ("kt-a", "kt-b")}
     session = open_session(connect=[router_endpoint])
     survivor_states: list[State] = []
-    subscriber = session.declare_subscriber(
-        Keys("c172", "kt-b").instance_verb(0, "state"),
-        lambda sample: survivor_states.append(decode(sample.payload.to_bytes(), State)),
-    )
+    subscriber = subscribe_states(session, Keys("c172", "kt-b"), 0, survivor_states.append)
     trainer = subprocess.Popen(
         skybridge(
             "agent",

@@ -5,6 +5,7 @@ import pytest
 
 from bridge.protocol import (
     MESSAGES,
+    PROTOCOL_VERSION,
     AgentsStepRequest,
     Control,
     Keys,
@@ -21,7 +22,7 @@ from bridge.protocol import (
 def test_every_message_has_a_valid_versioned_json_schema(message_type):
     schema = json_schema(message_type)
     jsonschema.Draft202012Validator.check_schema(schema)
-    assert schema["$id"] == f"urn:skybridge:v1:{message_type.__name__}"
+    assert schema["$id"] == f"urn:skybridge:v{PROTOCOL_VERSION}:{message_type.__name__}"
 
 
 @pytest.mark.parametrize(
@@ -61,7 +62,8 @@ def test_keys_follow_the_documented_layout_and_refuse_wildcards():
     keys = Keys("c172", "lab-1")
     assert keys.base == "skybridge/c172/lab-1"
     assert keys.verb("step") == "skybridge/c172/lab-1/step"
-    assert keys.instance_verb(3, "state") == "skybridge/c172/lab-1/3/state"
+    assert keys.verb("state") == "skybridge/c172/lab-1/state"
+    assert keys.instance_verb(3, "event") == "skybridge/c172/lab-1/3/event"
     assert Keys("c172").base == "skybridge/c172/*"
     for bad in ("a/b", "**", "x?y", "@admin", ""):
         with pytest.raises(ValueError, match="must be"):

@@ -17,7 +17,7 @@ import pytest
 from mcap.reader import make_reader
 
 from bridge.client import RemoteEnv, RemoteVectorEnv
-from bridge.protocol import Control, Event, State, decode, encode, json_schema
+from bridge.protocol import Control, Event, State, States, decode, encode, json_schema
 from bridge.server import Bridge
 from bridge.session import open_session
 from bridge.sims import SIMS
@@ -62,7 +62,7 @@ def flight(router_endpoint, tmp_path_factory) -> Path:
     session = open_session(connect=[router_endpoint])
     # No wall-clock budget on the Foxglove fixes: every simulated 0.1 s gets one.
     with recording(session, path, foxglove_budget_hz=1e9) as recorder:
-        assert wait_until(lambda: all(bridge._listened))  # the bridge sees the subscriber
+        assert wait_until(lambda: bridge._listened)  # the bridge sees the subscriber
         envs = RemoteVectorEnv("c172", 2, connect=[router_endpoint], bridges=["rec"])
         envs.reset(seed=7)
         rng = np.random.default_rng(0)
@@ -98,23 +98,31 @@ def flight(router_endpoint, tmp_path_factory) -> Path:
     return path
 
 
+def states_of(path: Path, instance: int) -> list[State]:
+    """Every ``State`` of instance ``instance`` of bridge ``rec`` in a recording, in order."""
+    rows = read_channels(path)["skybridge/c172/rec/state"]
+    messages = (decode(m.data, States) for _, _, m in rows)
+    return [s for message in messages for s in message.states if s.instance == instance]
+
+
 def test_channels_carry_the_protocol_schemas_and_the_timestamps(flight):
     channels = read_channels(flight)
-    state = channels["skybridge/c172/rec/0/state"]
+    state = channels["skybridge/c172/rec/state"]  # both instances' States, one per query
     schema, channel, _ = state[0]
     assert (schema.name, schema.encoding, channel.message_encoding) == (
-        "skybridge.State",
+        "skybridge.States",
         "jsonschema",
         "json",
     )
-    assert json.loads(schema.data) == json_schema(State)  # the one protocol definition
+    assert json.loads(schema.data) == json_schema(States)  # the one protocol definition
     for _, _, message in state:
-        record = decode(message.data, State)
+        record = decode(message.data, States)
         assert message.publish_time == record.stamp_ns  # the message's own time
         assert message.log_time >= record.stamp_ns  # received after it was sent
     assert [m.sequence for _, _, m in state] == list(range(len(state)))
-    # 1 (reset) + 50 steps on instance 0
-    assert len(state) == 51
+    # the vector env's reset and 50 steps of both, then instance 1's reset, pose and step
+    assert len(state) == 54
+    assert len(states_of(flight, 0)) == 51
     event_schema = channels["skybridge/c172/rec/1/event"][0][0]
     assert json.loads(event_schema.data) == json_schema(Event)
     assert channels["skybridge/c172/rec/0/ctrl"][0][0].name == "skybridge.Control"
@@ -175,7 +183,7 @@ def test_well_known_channels_validate_against_foxglove_published_schemas(flight)
 
 def test_location_and_transform_follow_the_state(flight):
     channels = read_channels(flight)
-    states = [decode(m.data, State) for _, _, m in channels["skybridge/c172/rec/0/state"]]
+    states = states_of(flight, 0)
     fixes = [json.loads(m.data) for _, _, m in channels["foxglove/c172/rec/0/location"]]
     transforms = [json.loads(m.data) for _, _, m in channels["foxglove/c172/rec/0/transform"]]
     assert len(fixes) == len(states)
@@ -204,7 +212,7 @@ def test_fixes_follow_simulated_time_within_a_wall_clock_budget():
             i, step = k % 2, k // 2
             t = 0.1 * (step - reset_at if 0 <= reset_at <= step else step)
             state = State("b", i, 1, step, False, k * dt_ns, {**telemetry, "time_s": t})
-            for item in deriver.state(f"skybridge/c172/b/{i}/state", state):
+            for item in deriver.state("skybridge/c172/b/state", state):
                 count[item.topic.rsplit("/", 1)[-1]] += item.type is LocationFix
         return dict(count)
 
@@ -241,7 +249,7 @@ def test_record_replay_record_gives_the_same_messages_on_every_channel(
 def test_replay_keeps_the_recorded_timing_and_filters_keys(flight, router_endpoint, tmp_path):
     again = tmp_path / "filtered.mcap"
     session = open_session(connect=[router_endpoint])
-    wanted = "skybridge/c172/rec/0/*"
+    wanted = "skybridge/c172/rec/0/*"  # instance 0's events and controls
     with Recorder(session, again, keys=[wanted], foxglove=False):
         stats = replay(session, flight, ReplayConfig(speed=2.0, keys=(wanted,), wait_s=5.0))
     session.close()
@@ -255,11 +263,7 @@ def test_replay_keeps_the_recorded_timing_and_filters_keys(flight, router_endpoi
     recorded_s = (max(times) - min(times)) / 1e9
     assert stats.wall_s == pytest.approx(recorded_s / 2, abs=0.1)
     got = read_channels(again)
-    assert set(got) == {
-        "skybridge/c172/rec/0/state",
-        "skybridge/c172/rec/0/event",
-        "skybridge/c172/rec/0/ctrl",
-    }
+    assert set(got) == {"skybridge/c172/rec/0/event", "skybridge/c172/rec/0/ctrl"}
     replayed = sorted(m.log_time for rows in got.values() for _, _, m in rows)
     assert (replayed[-1] - replayed[0]) / 1e9 == pytest.approx(recorded_s / 2, abs=0.1)
 
@@ -267,7 +271,7 @@ def test_replay_keeps_the_recorded_timing_and_filters_keys(flight, router_endpoi
 def test_inspect_reports_topics_rates_and_episode_outcomes(flight, capsys):
     found = inspect_recording(flight)
     counts = {t.topic: t.messages for t in found.topics}
-    assert counts["skybridge/c172/rec/0/state"] == 51
+    assert counts["skybridge/c172/rec/state"] == 54
     assert found.duration_s > 0
     assert found.unknown_keys == ["skybridge/lab/notes", "skybridge/lab/blob"]
     outcomes = [(e.aircraft, e.episode, e.seed, e.steps, e.outcome) for e in found.episodes]
@@ -283,19 +287,24 @@ def test_inspect_reports_topics_rates_and_episode_outcomes(flight, capsys):
     assert main(["inspect", str(flight)]) == 0
     table = capsys.readouterr().out
     assert "time_limit" in table
-    assert "skybridge.State" in table
+    assert "skybridge.States" in table
 
 
 def test_each_instance_publishes_its_states_and_events_in_order(flight):
-    # The bridge puts a query's messages after its reply: their order per instance is kept.
+    # The bridge puts a query's messages after its reply, its instances' states in one States
+    # message: the order of each instance's events and states is kept.
     stream = defaultdict(list)
     with flight.open("rb") as f:
         for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
             leaf = channel.topic.rsplit("/", 1)[-1]
-            if channel.topic.startswith("skybridge/c172/rec/") and leaf in ("state", "event"):
-                decoded = decode(message.data, State if leaf == "state" else Event)
-                kind = "state" if leaf == "state" else decoded.kind
-                stream[decoded.instance].append((kind, decoded.episode, decoded.step))
+            if not channel.topic.startswith("skybridge/c172/rec/"):
+                continue
+            if leaf == "state":
+                for state in decode(message.data, States).states:
+                    stream[state.instance].append(("state", state.episode, state.step))
+            elif leaf == "event":
+                event = decode(message.data, Event)
+                stream[event.instance].append((event.kind, event.episode, event.step))
     for messages in stream.values():
         for before, (kind, episode, step), after in zip(
             messages, messages[1:], messages[2:], strict=False
@@ -378,7 +387,7 @@ def test_recover_salvages_a_torn_file_and_reports_the_loss(flight, tmp_path):
 
 def test_rotation_by_size_and_by_time_gives_finished_files(router_endpoint, tmp_path):
     session = open_session(connect=[router_endpoint])
-    key = "skybridge/c172/rot/0/state"
+    key = "skybridge/c172/rot/state"
     by_size = Recorder(session, tmp_path / "size.mcap", rotate_bytes=64 * 1024, flush_s=0.05)
     by_time = Recorder(session, tmp_path / "time.mcap", rotate_s=0.3, flush_s=0.05)
     dropping = Recorder(session, tmp_path / "none.mcap", max_queue=0)
@@ -389,7 +398,7 @@ def test_rotation_by_size_and_by_time_gives_finished_files(router_endpoint, tmp_
     for step in range(600):
         noise = os.urandom(300).hex()  # incompressible: the files grow as the bytes come
         publisher.put(
-            encode(State("rot", 0, 1, step, False, step, {"altitude_ft": 6000.0, "n": noise}))
+            encode(States("rot", step, [State("rot", 0, 1, step, False, step, {"n": noise})]))
         )
         if step % 50 == 0:
             time.sleep(0.1)
@@ -405,7 +414,7 @@ def test_rotation_by_size_and_by_time_gives_finished_files(router_endpoint, tmp_
         for path in recorder.paths:
             found = inspect_recording(path)  # finished, or this raises
             assert found.messages > 0
-            steps += [json.loads(b)["step"] for b in payloads(path)[key]]
+            steps += [json.loads(b)["states"][0]["step"] for b in payloads(path)[key]]
         assert steps == list(range(600))
     assert max(p.stat().st_size for p in by_size.paths) < 64 * 1024 + 64 * 1024
 

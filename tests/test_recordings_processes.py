@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from bridge.client import RemoteVectorEnv
-from bridge.protocol import State, decode, encode
+from bridge.protocol import State, States, decode, encode
 from bridge.session import open_session
 from recordings.inspect import inspect_recording
 from recordings.process import RecorderProcess, RecordingFailed, recording_process
@@ -25,7 +25,7 @@ from sim.cli import main
 from tests.bus import free_endpoint, stop, wait_until
 from tests.test_recordings import payloads
 
-KEY = "skybridge/c172/kill/0/state"
+KEY = "skybridge/c172/kill/state"
 RATE_HZ = 400
 
 
@@ -35,7 +35,7 @@ def start_recorder(router: str, path: Path) -> subprocess.Popen:
 
 
 def steps_in(path: Path) -> list[int]:
-    return [decode(b, State).step for b in payloads(path)[KEY]]
+    return [decode(b, States).states[0].step for b in payloads(path)[KEY]]
 
 
 def test_kill_9_loses_at_most_the_last_second_and_sigterm_finishes_the_file(
@@ -57,7 +57,8 @@ def test_kill_9_loses_at_most_the_last_second_and_sigterm_finishes_the_file(
         while time.monotonic() - started < 3.5:
             now = time.time_ns()
             step = len(sent)
-            publisher.put(encode(State("kill", 0, 1, step, False, now, {"altitude_ft": 6e3})))
+            state = State("kill", 0, 1, step, False, now, {"altitude_ft": 6e3})
+            publisher.put(encode(States("kill", now, [state])))
             sent.append(now)
             if kill_at is None and time.monotonic() - started >= 3.0:
                 kill_at = time.time_ns()
@@ -124,8 +125,9 @@ def test_record_process_records_every_step_and_finishes_the_file(hosted, router_
     assert summary.path == path
     assert summary.dropped == 0
     found = payloads(path)  # a finished file: the reader needs its summary and index
+    states = [s for b in found["skybridge/c172/child/state"] for s in decode(b, States).states]
     for i in range(2):
-        steps = [decode(b, State).step for b in found[f"skybridge/c172/child/{i}/state"]]
+        steps = [s.step for s in states if s.instance == i]
         assert steps == list(range(1, 41))  # every step flown inside the block, in order
     assert summary.written + summary.derived == sum(len(rows) for rows in found.values())
 

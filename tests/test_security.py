@@ -38,7 +38,7 @@ from bridge.server import Bridge
 from bridge.session import open_session, session_config
 from bridge.sims import SIMS
 from sim.cli import build_parser, main
-from tests.bus import free_endpoint, stop, wait_until
+from tests.bus import free_endpoint, stop, subscribe_states, wait_until
 
 REPOSITORY = Path(__file__).resolve().parent.parent
 ZENOH_CONFIGS = REPOSITORY / "docker" / "zenoh"
@@ -177,9 +177,7 @@ def test_a_read_only_identity_reads_but_cannot_move_the_aircraft(bus, name):
     keys = Keys("c172", "guarded")
     query(agent, keys.instance_verb(0, "reset"), ResetRequest(seeds=[7]))
     states: queue.SimpleQueue[State] = queue.SimpleQueue()
-    subscriber = reader.declare_subscriber(
-        keys.instance_verb(0, "state"), lambda s: states.put(decode(s.payload.to_bytes(), State))
-    )
+    subscriber = subscribe_states(reader, keys, 0, states.put)
     tokens = reader.liveliness().get(keys.instance("*"), timeout=5.0)
     assert [str(reply.ok.key_expr) for reply in tokens] == [keys.instance(0)]
     (info,) = query(reader, keys.verb("info"))

@@ -28,7 +28,7 @@ from tests.bus import free_endpoint, stop
 
 SKYBRIDGE = Path(sys.executable).with_name("skybridge")
 STOP_ORDER = ("autopilot", "xpc", "mavlink", "recorder", "bridge", "router")
-STATE_KEY = "skybridge/c172/embedded/0/state"
+STATE_KEY = "skybridge/c172/embedded/state"  # one States per step, of the one aircraft
 EVENT_KEY = "skybridge/c172/embedded/0/event"
 STATUS_KEY = "skybridge/agent/mission/status"
 GETP = b"GETP\x00\x00"  # aircraft 0's position
@@ -195,7 +195,7 @@ def test_sigint_stops_everything_in_order_and_finishes_the_recording(tmp_path):
     mcap = out / "flight.mcap"
     found = inspect_recording(mcap)
     assert [(e.episode, e.outcome) for e in found.episodes] == [(1, "unfinished")]
-    states = recorded(mcap, STATE_KEY)
+    states = [state for message in recorded(mcap, STATE_KEY) for state in message["states"]]
     assert [s["step"] for s in states] == list(range(steps + 1))
     statuses = recorded(mcap, STATUS_KEY)
     assert statuses[-1]["mode"] == "stopped"
