@@ -12,8 +12,21 @@ from gymnasium.utils.env_checker import check_env
 
 import sim
 from bridge.client import BridgeError, BridgeRejected, RemoteEnv, RemoteVectorEnv
-from bridge.protocol import Control, Diagnostics, Event, Keys, State, decode, encode
+from bridge.protocol import (
+    STATES_PER_MESSAGE,
+    Control,
+    Diagnostics,
+    Event,
+    Keys,
+    ResetRequest,
+    State,
+    States,
+    decode,
+    encode,
+)
+from bridge.server import Bridge
 from bridge.session import open_session
+from bridge.sims import SIMS
 from tests.bus import subscribe_states, wait_until
 
 SHORT_EPISODES_S = 3.0
@@ -248,3 +261,29 @@ def _drain(events: queue.SimpleQueue) -> list[tuple[str, str]]:
         event = events.get()
         drained.append((event.kind, event.detail))
     return drained
+
+
+def test_a_query_publishes_every_instance_it_moved_in_states_messages_of_at_most_256(
+    router_endpoint,
+):
+    count = STATES_PER_MESSAGE + 1
+    bridge_session, session = (open_session(connect=[router_endpoint]) for _ in range(2))
+    bridge = Bridge(bridge_session, SIMS["drone"], "random", count, "many", "skybridge")
+    bridge.start()
+    received: queue.SimpleQueue[States] = queue.SimpleQueue()
+    subscriber = session.declare_subscriber(
+        bridge.keys.verb("state"), lambda s: received.put(decode(s.payload.to_bytes(), States))
+    )
+    try:
+        assert wait_until(lambda: bridge._listened)
+        bridge.handle(bridge.keys.verb("reset"), encode(ResetRequest(seeds=list(range(count)))))
+        first, second = received.get(timeout=10), received.get(timeout=10)
+        assert [len(first.states), len(second.states)] == [STATES_PER_MESSAGE, 1]
+        instances = [s.instance for s in (*first.states, *second.states)]
+        assert instances == list(range(count))  # every instance once, in the order they moved
+        assert all((s.episode, s.step) == (1, 0) for s in (*first.states, *second.states))
+    finally:
+        subscriber.undeclare()
+        bridge.close()
+        bridge_session.close()
+        session.close()
