@@ -326,30 +326,27 @@ class MavlinkAdapter:
             return  # MAVLink has 254 vehicle ids
         vehicle = Vehicle(sysid, *key)
         vehicle.due = {msg_id: time.monotonic() for msg_id in vehicle.intervals}
-        self._fetch_telemetry([vehicle])
-        self.vehicles[key] = vehicle
+        self.vehicles[key] = vehicle  # its telemetry is fetched before the loop serves it
 
     def _fetch_missing_telemetry(self) -> None:
-        """Ask again for the telemetry of the vehicles that have none and are due."""
+        """One ``get`` for each vehicle that has no telemetry and is due (a new one at once),
+        all sent together; a vehicle that gets no answer (its bridge was too busy, or gone)
+        asks again after :data:`TELEMETRY_RETRY_S`."""
         now = time.monotonic()
         missing = [v for v in self.vehicles.values() if not v.telemetry and v.fetch_due <= now]
-        if missing:
-            self._fetch_telemetry(missing)
-
-    def _fetch_telemetry(self, vehicles: list[Vehicle]) -> None:
-        """One ``get`` per vehicle, sent at once; a vehicle that gets no answer (its bridge
-        was too busy, or gone) asks again after :data:`TELEMETRY_RETRY_S`."""
+        if not missing:
+            return
         calls = [
             (
                 v.bridge,
                 Keys(self.sim, v.bridge, self.prefix).instance_verb(v.instance, "get"),
                 GetRequest(),
             )
-            for v in vehicles
+            for v in missing
         ]
         replies = self.bus.query_all(calls, GetReply, return_exceptions=True)
         retry = time.monotonic() + TELEMETRY_RETRY_S
-        for vehicle, reply in zip(vehicles, replies, strict=True):
+        for vehicle, reply in zip(missing, replies, strict=True):
             if isinstance(reply, GetReply) and reply.values[0]:
                 vehicle.update(reply.values[0])
             else:

@@ -243,9 +243,12 @@ def test_a_vehicle_whose_bridge_did_not_answer_gets_its_telemetry_later(router_e
         stack.callback(gcs.close)
         adapter = stack.enter_context(serving_mavlink(session, f"udpout:127.0.0.1:{port}"))
         assert wait_until(lambda: ("frozen", 0) in adapter.vehicles, timeout=10)
-        assert adapter.vehicles[("frozen", 0)].telemetry == {}  # the first get went unanswered
+        vehicle = adapter.vehicles[("frozen", 0)]
+        # the first get went unanswered: no telemetry, and the next get is scheduled
+        assert wait_until(lambda: vehicle.fetch_due > 0, timeout=10)
+        assert vehicle.telemetry == {}
         os.kill(bridge.pid, signal.SIGCONT)
-        assert wait_until(lambda: adapter.vehicles[("frozen", 0)].telemetry, timeout=10)
+        assert wait_until(lambda: vehicle.telemetry, timeout=10)
         receive(gcs, "HEARTBEAT")  # the ground station learns where the vehicle is
         ack = command(gcs, mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
         assert ack.result == mav.MAV_RESULT_ACCEPTED
