@@ -3,13 +3,12 @@ costs a training loop.
 
 1. **Rate.** A publisher process sends ``States`` messages of one real C172 ``State`` each
    (``C172Env.telemetry()``, about 1 KB of JSON) on the ``state`` keys of 16 bridges, through
-   an embedded router in this process,
-   at each offered rate for ``--seconds`` (``max``: as fast as it can). The recorder
-   (:class:`recordings.recorder.Recorder`, what ``skybridge record`` runs, Foxglove channels
-   included) runs in this process and writes a real zstd MCAP file. Reported: what was sent,
-   received and written per second, drops (queue full) and messages lost on the way (sent -
-   received), and how long the writer needed after the last message to have everything on
-   disk.
+   an embedded router in this process, at each offered rate for ``--seconds`` (``max``: as
+   fast as it can). The recorder (:class:`recordings.recorder.Recorder`, what ``skybridge
+   record`` runs, Foxglove channels included) runs in this process and writes a real zstd
+   MCAP file. Reported: what was sent, received and written per second, drops (queue full)
+   and messages lost on the way (sent - received), and how long the writer needed after the
+   last message to have everything on disk.
 2. **Training.** Real training: PPO (``agent.trainer.Trainer``, ``make_config("ppo",
    num_envs=--envs)``, the C172 observation bounds and progress shaping, torch on one thread)
    on a lockstep ``RemoteVectorEnv`` of ``--envs`` C172s hosted by a ``skybridge bridge
@@ -25,9 +24,9 @@ costs a training loop.
    between them is the variant's alone; the rotating order spreads any drift of the machine
    over all three instead of charging it to the variant that always runs last. The bench
    checks that every slot ended with the same weights (recording changes nothing the trainer
-   sees). Reported: every round's env steps per second (rollouts and updates together, the slot's
-   first reset left out), the medians, and the median of the per-round ratios, so noise on a
-   shared machine shows.
+   sees). Reported: every round's env steps per second (rollouts and updates together, the
+   slot's first reset left out), the medians, and the median of the per-round ratios, so
+   noise on a shared machine shows.
 
     python bench/recorder.py [--rates 25000 50000 max] [--seconds 4] [--envs 16] [--rounds 15]
                              [--updates 3]
@@ -179,10 +178,8 @@ def train_rate(trainer: Trainer, updates: int) -> float:
     first reset of the trainer's rollout collector is not counted)."""
     done = len(trainer.history)
     trainer.train(trainer.global_step + updates * trainer.config.batch_size)
-    records = trainer.history[done:]
-    return sum(trainer.config.batch_size for _ in records) / sum(
-        trainer.config.batch_size / r["steps_per_s"] for r in records
-    )
+    records = trainer.history[done:]  # each update's batch over its own duration
+    return len(records) / sum(1.0 / r["steps_per_s"] for r in records)
 
 
 @contextmanager

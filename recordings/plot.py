@@ -72,9 +72,10 @@ def read_track(path: str | Path, aircraft: str | None = None) -> Track:
             if aircraft is None and names and channel.topic == topics[0]:
                 aircraft = min(names, key=lambda name: int(name.rsplit("/", 1)[1]))
             if aircraft in names:
-                points.append(((message.log_time - start) / 1e9, names[aircraft].telemetry))
-                instance = names[aircraft].instance
-                event_topic = f"{channel.topic.rsplit('/', 1)[0]}/{instance}/event"
+                state = names[aircraft]
+                points.append(((message.log_time - start) / 1e9, state.telemetry))
+                if not event_topic:  # its events: <prefix>/<sim>/<bridge>/<i>/event
+                    event_topic = f"{channel.topic.rsplit('/', 1)[0]}/{state.instance}/event"
         if aircraft is None:
             raise RecordingError(f"{path}: no valid States message to plot")
         if aircraft not in seen:
