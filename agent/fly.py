@@ -69,6 +69,7 @@ class Autopilot:
         self.keys = AgentKeys(name, prefix)
         self.targets: queue.SimpleQueue[AgentTarget] = queue.SimpleQueue()
         self.rejected_targets = 0
+        self.rejected_states = 0  # malformed States publications, ignored
         self.stop = threading.Event()
         self._status = session.declare_publisher(self.keys.status)
         self._target_sub = session.declare_subscriber(self.keys.target, self._on_target)
@@ -153,7 +154,12 @@ class Autopilot:
         states: queue.Queue[State] = queue.Queue(maxsize=1)
 
         def latest(sample: zenoh.Sample) -> None:
-            for state in decode(sample.payload.to_bytes(), States).states:
+            try:
+                message = decode(sample.payload.to_bytes(), States)
+            except ProtocolError:
+                self.rejected_states += 1
+                return
+            for state in message.states:
                 if state.instance != self.instance:
                     continue
                 with contextlib.suppress(queue.Empty):

@@ -34,6 +34,7 @@ from bridge.mavlink import (
     read_signing_key,
 )
 from bridge.monitor import table
+from bridge.protocol import Keys
 from bridge.session import open_session
 from sim.cli import main
 from sim.fdm import M_PER_FT as FT
@@ -305,6 +306,28 @@ def test_signing_rejects_unsigned_and_wrongly_signed_commands(router_endpoint, h
 
 def skybridge(*args: str) -> list[str]:
     return [sys.executable, "-m", "sim.cli", *args]
+
+
+def test_malformed_state_publications_are_counted_and_change_nothing(router_endpoint, hosted):
+    """Garbage and a ``States`` with an unknown field on the bridge's ``state`` key: the
+    adapter and the autopilot count and drop each, and go on with the valid ones."""
+    with flying(router_endpoint, hosted) as (gcs, vehicle, autopilot, _):
+        receive(gcs, "HEARTBEAT")
+        assert wait_until(lambda: len(vehicle.vehicles) == 2 and autopilot.step > 0)
+        bad, step = vehicle.counts["bad"], autopilot.step
+        session = open_session(connect=[router_endpoint])
+        try:
+            publisher = session.declare_publisher(Keys("c172", "mav").verb("state"))
+            assert wait_until(lambda: publisher.matching_status.matching)
+            time.sleep(0.3)  # both subscriptions have reached this session
+            publisher.put(b"\x00 not json")
+            publisher.put(b'{"bridge": "mav", "stamp_ns": 1, "states": [], "extra": 1}')
+            assert wait_until(lambda: vehicle.counts["bad"] == bad + 2)
+            assert wait_until(lambda: autopilot.rejected_states == 2)
+        finally:
+            session.close()
+        assert wait_until(lambda: autopilot.step > step + 5)  # still flying on valid States
+        assert receive(gcs, "ATTITUDE", system=1) is not None
 
 
 def test_monitor_once_json_reports_the_vehicle(router_endpoint, hosted):
