@@ -9,6 +9,13 @@ and explore after a target change. Sampled actions are *not* squashed: the env c
 continuous-action detail 5). Actor and critic are separate Tanh MLPs, orthogonally
 initialised (hidden sqrt(2), mean head 0.01, value head 1), as SB3 and CleanRL do.
 
+The forward passes call ``torch.nn.functional`` on the layers' parameters instead of calling
+the layers: on networks this small, ``nn.Module.__call__``'s per-call bookkeeping costs more
+than the arithmetic. The distributions skip their argument checks too: the standard
+deviation is positive by construction, and a policy file with weights that are not finite is
+refused when it loads (:func:`agent.policy.load_policy`). The operations, and so every result
+bit, are those of calling the layers.
+
 The Bernoulli actor is seed 000's: one sigmoid head per switch (for the drone, one per
 thruster), each sampled independently; its deterministic action switches on where the
 probability passes 0.5.
@@ -22,6 +29,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 from torch.distributions import Bernoulli, Distribution, Normal
+from torch.nn import functional as F
 
 
 @dataclass(frozen=True)
@@ -53,12 +61,26 @@ def layer(n_in: int, n_out: int, gain: float) -> nn.Linear:
     return linear
 
 
-def mlp(n_in: int, hidden: tuple[int, ...]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for width in hidden:
-        layers += [layer(n_in, width, math.sqrt(2.0)), nn.Tanh()]
-        n_in = width
-    return nn.Sequential(*layers)
+def linear(module: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """``module(x)`` without ``nn.Module.__call__``'s overhead."""
+    return F.linear(x, module.weight, module.bias)
+
+
+class TanhMLP(nn.Sequential):
+    """Linear layers, each followed by a tanh (``Linear, Tanh, Linear, Tanh, ...``)."""
+
+    def __init__(self, n_in: int, hidden: tuple[int, ...]) -> None:
+        layers: list[nn.Module] = []
+        for width in hidden:
+            layers += [layer(n_in, width, math.sqrt(2.0)), nn.Tanh()]
+            n_in = width
+        super().__init__(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for module in self:
+            if isinstance(module, nn.Linear):  # its tanh follows: applied here
+                x = torch.tanh(linear(module, x))
+        return x
 
 
 class GaussianActor(nn.Module):
@@ -66,7 +88,7 @@ class GaussianActor(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, config: NetworkConfig) -> None:
         super().__init__()
-        self.trunk = mlp(obs_dim, config.hidden)
+        self.trunk = TanhMLP(obs_dim, config.hidden)
         self.mean = layer(config.hidden[-1], act_dim, 0.01)
         self.std = layer(config.hidden[-1], act_dim, 0.01)
         self.min_std = config.min_std
@@ -75,9 +97,9 @@ class GaussianActor(nn.Module):
         nn.init.constant_(self.std.bias, math.log(math.expm1(excess)))
 
     def forward(self, obs: torch.Tensor) -> Normal:
-        features = self.trunk(obs)
-        std = nn.functional.softplus(self.std(features)) + self.min_std
-        return Normal(self.mean(features), std)
+        features = self.trunk.forward(obs)
+        std = F.softplus(linear(self.std, features)) + self.min_std
+        return Normal(linear(self.mean, features), std, validate_args=False)
 
     def act(self, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
         distribution = self(obs)
@@ -89,11 +111,11 @@ class BernoulliActor(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, config: NetworkConfig) -> None:
         super().__init__()
-        self.trunk = mlp(obs_dim, config.hidden)
+        self.trunk = TanhMLP(obs_dim, config.hidden)
         self.logits = layer(config.hidden[-1], act_dim, 0.01)
 
     def forward(self, obs: torch.Tensor) -> Bernoulli:
-        return Bernoulli(logits=self.logits(self.trunk(obs)))
+        return Bernoulli(logits=linear(self.logits, self.trunk.forward(obs)), validate_args=False)
 
     def act(self, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
         distribution = self(obs)
@@ -116,10 +138,11 @@ class Critic(nn.Module):
 
     def __init__(self, obs_dim: int, config: NetworkConfig) -> None:
         super().__init__()
-        self.net = nn.Sequential(mlp(obs_dim, config.hidden), layer(config.hidden[-1], 1, 1.0))
+        self.net = nn.Sequential(TanhMLP(obs_dim, config.hidden), layer(config.hidden[-1], 1, 1.0))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs).squeeze(-1)
+        trunk, head = self.net
+        return linear(head, trunk.forward(obs)).squeeze(-1)
 
 
 class ActorCritic(nn.Module):

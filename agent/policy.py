@@ -160,6 +160,8 @@ def _loader(policy_class: type[Policy]) -> Callable[[dict[str, Any]], Policy]:
         network = NetworkConfig(**{**state["network"], "hidden": tuple(state["network"]["hidden"])})
         actor = make_actor(state["obs_dim"], state["act_dim"], network)
         actor.load_state_dict(state["actor"])
+        if not all(torch.isfinite(p).all() for p in actor.parameters()):
+            raise ValueError("the policy's weights are not all finite (a diverged training?)")
         normalizer = RunningNormalizer.from_tensors(state["normalizer"])
         return policy_class(
             actor, normalizer, state["low"].numpy(), state["high"].numpy(), state["metadata"]

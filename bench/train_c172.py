@@ -1,21 +1,22 @@
 """Our A2C and PPO against Stable-Baselines3's, on the same C172 env and step budget.
 
-Every run trains on the same 16 envs of ``c172:hold-short`` (the seed task, one-minute
-episodes) for at most ``--budget`` steps. Every ``--check-every`` steps the clock stops and
-the deterministic policy flies the criterion: 20 seeded S1 episodes (seeds 0..19, the full
-5-minute seed task) with 0 crashes and >= 95 % of the time in band (+-10 ft and +-15 deg). The
-wall time to the criterion counts training only. At the end, each final policy flies S1-S3.
+Every run trains on the same ``--num-envs`` envs (16) of ``c172:hold-short`` (the seed task,
+one-minute episodes) for at most ``--budget`` steps. Every ``--check-every`` steps the clock
+stops and the deterministic policy flies the criterion: 20 seeded S1 episodes (seeds 0..19, the
+full 5-minute seed task) with 0 crashes and >= 95 % of the time in band (+-10 ft and +-15 deg).
+The wall time to the criterion counts training only. At the end, each final policy flies S1-S3.
 
 * ``ours-a2c``, ``ours-ppo``: :mod:`agent` with its defaults (``make_config``) and the C172's
   settings (``AGENT_SIMS["c172"].settings``, as ``skybridge agent train`` uses them), the C172
   input bounds and progress shaping of :mod:`agent.sims`.
 * ``sb3-a2c``, ``sb3-ppo``: ``stable_baselines3.A2C`` / ``PPO("MlpPolicy", env)`` with default
-  settings on a ``DummyVecEnv`` of the same 16 envs.
+  settings on a ``DummyVecEnv`` of the same envs.
 * ``ours-ppo-bus``: our PPO over the bus: ``RemoteVectorEnv`` over two ``skybridge bridge``
-  processes of 8 aircraft each (both cores step), through an embedded router. Its steps/s is
-  compared with ``ours-ppo``'s, both measured over training only.
+  processes of ``--num-envs / 2`` aircraft each (both cores step), through an embedded
+  router. Its steps/s is compared with ``ours-ppo``'s, both measured over training only.
 
     python bench/train_c172.py [--budget 600000] [--check-every 50000] [--final-episodes 10]
+        [--num-envs 16] [--runs ours-a2c ours-ppo ours-ppo-bus sb3-a2c sb3-ppo]
 """
 
 from __future__ import annotations
@@ -45,7 +46,6 @@ from bridge.client import RemoteVectorEnv
 from bridge.session import open_session
 
 TASK = "hold-short"
-NUM_ENVS = 16
 CRITERION_SEEDS = list(range(20))
 CRITERION_IN_BAND_PCT = 95.0
 
@@ -122,8 +122,8 @@ def check(run: Run, clock: Clock, steps: int, save: Callable[[Path], Path]) -> b
     return met
 
 
-def local_envs() -> gym.vector.VectorEnv:
-    return gym.make_vec(sim.C172_ENV_ID, NUM_ENVS, vectorization_mode="sync", task=TASK)
+def local_envs(num_envs: int) -> gym.vector.VectorEnv:
+    return gym.make_vec(sim.C172_ENV_ID, num_envs, vectorization_mode="sync", task=TASK)
 
 
 def train_ours(run: Run, algo: str, envs: gym.vector.VectorEnv, args: argparse.Namespace) -> Path:
@@ -131,7 +131,7 @@ def train_ours(run: Run, algo: str, envs: gym.vector.VectorEnv, args: argparse.N
     trainer = Trainer(
         envs,
         algo,
-        make_config(algo, **{**agent_sim.settings.get(algo, {}), "num_envs": NUM_ENVS}),
+        make_config(algo, **{**agent_sim.settings.get(algo, {}), "num_envs": args.num_envs}),
         seed=args.seed,
         observation_bounds=agent_sim.observation_bounds,
         shaping=c172_progress,  # the seed task's criterion: no governor, no target steps
@@ -163,7 +163,7 @@ def train_sb3(run: Run, algo: str, args: argparse.Namespace) -> Path:
 
     envs = make_vec_env(
         sim.C172_ENV_ID,
-        n_envs=NUM_ENVS,
+        n_envs=args.num_envs,
         seed=args.seed,
         env_kwargs={"task": TASK, "render_mode": None},
     )
@@ -192,21 +192,21 @@ def train_sb3(run: Run, algo: str, args: argparse.Namespace) -> Path:
 
 
 @contextlib.contextmanager
-def two_bridges():
-    """An embedded router and two bridge processes of NUM_ENVS / 2 aircraft each."""
+def two_bridges(num_envs: int):
+    """An embedded router and two bridge processes of ``num_envs / 2`` aircraft each."""
     with contextlib.ExitStack() as stack:
         port = 17447 + (int(time.time()) % 1000)
         endpoint = f"tcp/127.0.0.1:{port}"
         router = open_session("router", connect=[], listen=[endpoint])
         stack.callback(router.close)
         processes = [
-            start_bridge(endpoint, f"bench-{k}", NUM_ENVS // 2, "--sim", f"c172:{TASK}")
+            start_bridge(endpoint, f"bench-{k}", num_envs // 2, "--sim", f"c172:{TASK}")
             for k in range(2)
         ]
         for process in processes:
             stack.callback(process.wait, 10)
             stack.callback(process.terminate)
-        envs = RemoteVectorEnv("c172", NUM_ENVS, connect=[endpoint], discover_timeout=30.0)
+        envs = RemoteVectorEnv("c172", num_envs, connect=[endpoint], discover_timeout=30.0)
         stack.callback(envs.close)
         yield envs
 
@@ -220,9 +220,14 @@ def main() -> None:
     parser.add_argument("--final-episodes", type=int, default=10, help="per scenario")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
+        "--num-envs", type=int, default=16, help="envs per run (an even number: two bridges)"
+    )
+    parser.add_argument(
         "--runs", nargs="+", default=["ours-a2c", "ours-ppo", "ours-ppo-bus", "sb3-a2c", "sb3-ppo"]
     )
     args = parser.parse_args()
+    if args.num_envs < 2 or args.num_envs % 2:
+        parser.error(f"--num-envs must be an even number >= 2 (two bridges), got {args.num_envs}")
     torch.set_num_threads(1)
     folder = Path(tempfile.mkdtemp(prefix="train-c172-"))
     runs, finals = [], {}
@@ -230,10 +235,10 @@ def main() -> None:
         run = Run(name, folder)
         print(f"{name}: training (budget {args.budget:,} steps)", flush=True)
         if name == "ours-ppo-bus":
-            with two_bridges() as envs:
+            with two_bridges(args.num_envs) as envs:
                 finals[name] = train_ours(run, "ppo", envs, args)
         elif name.startswith("ours-"):
-            envs = local_envs()
+            envs = local_envs(args.num_envs)
             finals[name] = train_ours(run, name.removeprefix("ours-"), envs, args)
             envs.close()
         else:
@@ -242,7 +247,7 @@ def main() -> None:
     console = Console(width=200)
     table = Table(
         title=f"criterion: 0 crashes and >= {CRITERION_IN_BAND_PCT:.0f} % in band over "
-        f"S1 seeds 0..19; {NUM_ENVS} envs of c172:{TASK}; 2 cores"
+        f"S1 seeds 0..19; {args.num_envs} envs of c172:{TASK}; 2 cores"
     )
     for column in (
         "run",

@@ -190,6 +190,10 @@ def test_policy_files_act_on_one_observation_or_a_batch_and_reject_other_files(t
         load_policy(tmp_path / "checkpoint.pt")
     with pytest.raises(ValueError, match="no such file"):
         load_policy(tmp_path / "missing.pt")
+    with torch.no_grad():
+        trainer.model.actor.mean.weight[0, 0] = float("nan")
+    with pytest.raises(ValueError, match="weights are not all finite"):
+        load_policy(trainer.save_policy(tmp_path / "diverged.pt"))
     envs.close()
 
 
@@ -199,6 +203,22 @@ def test_config_rejects_unknown_settings_and_documents_the_horizon():
     with pytest.raises(ValueError, match="unknown algorithm"):
         make_config("dqn")
     assert make_config("a2c", gamma=0.99).horizon_s(agent_hz=10.0) == pytest.approx(10.0)
+
+
+def test_the_networks_compute_exactly_what_calling_their_layers_computes():
+    torch.manual_seed(0)
+    model = ActorCritic(11, 4, NetworkConfig(hidden=(32, 16)))
+    obs = torch.randn(64, 11)
+    distribution, values = model.actor(obs), model.critic(obs)
+    # The reference: every layer called as a module, the way nn.Sequential evaluates them.
+    features = torch.nn.Sequential.forward(model.actor.trunk, obs)
+    std = torch.nn.functional.softplus(model.actor.std(features)) + model.actor.min_std
+    assert torch.equal(distribution.mean, model.actor.mean(features))
+    assert torch.equal(distribution.stddev, std)
+    trunk, head = model.critic.net
+    assert torch.equal(values, head(torch.nn.Sequential.forward(trunk, obs)).squeeze(-1))
+    values.sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.critic.parameters())
 
 
 @pytest.mark.parametrize(("norm", "size"), [("squared", torch.square), ("l1", torch.abs)])
