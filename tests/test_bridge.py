@@ -40,6 +40,14 @@ def matched_publisher(session, key: str):
     return publisher
 
 
+def assert_same_infos(got: dict, want: dict) -> None:
+    """Vector infos alike: the same keys, each an array of the same dtype and values."""
+    assert sorted(got) == sorted(want)
+    for key, value in want.items():
+        assert got[key].dtype == value.dtype, key
+        assert got[key].tolist() == value.tolist(), key
+
+
 def test_lockstep_over_the_bus_is_bit_identical_to_the_local_vector_env(router_endpoint, hosted):
     hosted("det", 3, episode_s=SHORT_EPISODES_S)
     remote = RemoteVectorEnv("c172", 3, connect=[router_endpoint], bridges=["det"])
@@ -49,7 +57,7 @@ def test_lockstep_over_the_bus_is_bit_identical_to_the_local_vector_env(router_e
     remote_obs, remote_info = remote.reset(seed=11)
     local_obs, local_info = local.reset(seed=11)
     np.testing.assert_array_equal(remote_obs, local_obs)
-    assert remote_info["target_heading_deg"].tolist() == local_info["target_heading_deg"].tolist()
+    assert_same_infos(remote_info, local_info)
     rng = np.random.default_rng(5)
     ends = 0
     for _ in range(80):  # several episodes: exercises next-step autoreset on both
@@ -58,6 +66,7 @@ def test_lockstep_over_the_bus_is_bit_identical_to_the_local_vector_env(router_e
         want = local.step(actions)
         for a, b in zip(got[:4], want[:4], strict=True):
             np.testing.assert_array_equal(a, b)
+        assert_same_infos(got[4], want[4])
         ends += int(np.sum(got[2] | got[3]))
     assert ends >= 6
     remote.close()
