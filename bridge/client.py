@@ -71,7 +71,6 @@ _INPUT_ERRORS = frozenset(
     }
 )
 LOST_GRACE_S = 1.0
-_PLAIN = (bool, int, float, str)  # info values RemoteVectorEnv batches itself
 
 
 class BridgeLost(RuntimeError):
@@ -544,7 +543,9 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
         self._arrivals = {bridge: self.bus.arrivals(bridge) for bridge in self.bridges}
         replies = self._with_wait(lambda: self.bus.query_all(calls, ResetReply))
         obs = self._stack([r.observations for r in replies])
-        infos = self._batch_infos([info for r in replies for info in r.infos])
+        infos: dict[str, Any] = {}
+        for row, info in enumerate(i for r in replies for i in r.infos):
+            infos = self._add_info(infos, info, row)
         self._last_obs, self._started = obs, True
         return obs, infos
 
@@ -586,7 +587,10 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
             truncated += reply.truncated
             infos_by_row += reply.infos
         obs = np.asarray(observations, dtype=self.single_observation_space.dtype)
-        infos = self._batch_infos(infos_by_row)
+        infos: dict[str, Any] = {}
+        for row, info in enumerate(infos_by_row):
+            if info:
+                infos = self._add_info(infos, info, row)
         self._last_obs = obs
         return (
             obs,
@@ -640,32 +644,6 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
         self._arrivals[bridge] = self.bus.arrivals(bridge)
         if self.on_wait is not None:
             self.on_wait(bridge, True)
-
-    def _batch_infos(self, rows: list[dict[str, Any]]) -> dict[str, Any]:
-        """The rows' infos as Gymnasium batches them (``VectorEnv._add_info``): an array per
-        key, typed by its first value, with its mask under ``_key``. Plain ``bool`` / ``int``
-        / ``float`` / ``str`` values, all a bridge sends per step, are batched key by key here
-        (a row at a time costs more than the step's decoding); anything else as Gymnasium
-        does."""
-        if not all(type(v) in _PLAIN for info in rows for v in info.values()):
-            infos: dict[str, Any] = {}
-            for row, info in enumerate(rows):
-                infos = self._add_info(infos, info, row)
-            return infos
-        infos = {}
-        for key in dict.fromkeys(key for info in rows for key in info):
-            present = [row for row, info in enumerate(rows) if key in info]
-            kind = type(rows[present[0]][key])
-            values = (
-                np.full(self.num_envs, None, dtype=object)
-                if kind is str
-                else np.zeros(self.num_envs, dtype=kind)
-            )
-            values[present] = [rows[row][key] for row in present]
-            mask = np.zeros(self.num_envs, dtype=np.bool_)
-            mask[present] = True
-            infos[key], infos[f"_{key}"] = values, mask
-        return infos
 
     def _stack(self, parts: list[list[Any]]) -> np.ndarray:
         return np.asarray(
