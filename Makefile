@@ -35,14 +35,15 @@ bench: $(STAMP)
 	$(BIN)/python bench/scaleout.py
 	$(BIN)/python bench/soak.py
 
-# The shipped policy: PPO, seed 0, behind the reference governor, on three target steps in
-# four-minute episodes from the seed task's start (deterministic: the same command writes the
-# same file).
+# The shipped policy: PPO, seed 0, a residual on the PID baseline's controls, on three target
+# steps in four-minute episodes from the seed task's start (deterministic on one machine: the
+# same command writes the same file there).
 POLICY_RUN ?= runs/policy-c172
 POLICY_OUT ?= agent/policies/c172.pt
 POLICY_STEPS ?= 600000
+POLICY_SEED ?= 0
 policy: $(STAMP)
-	$(BIN)/skybridge agent train --sim c172 --algo ppo --seed 0 --quiet \
+	$(BIN)/skybridge agent train --sim c172-residual --algo ppo --seed $(POLICY_SEED) --quiet \
 		--steps $(POLICY_STEPS) --run-dir $(POLICY_RUN) --export $(POLICY_OUT)
 
 # The shipped swarm policies: MADDPG, seed 0, 1 M env steps of seed 001's exp9 and exp10 each

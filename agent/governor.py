@@ -25,6 +25,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from agent.wrapped_policy import WrappedPolicy
 from sim.c172 import OBSERVATION_INDEX
 from sim.tasks import RewardConfig, is_finite_number
 
@@ -138,32 +139,18 @@ class ReferenceGovernor:
         )
 
 
-class GovernedPolicy:
+class GovernedPolicy(WrappedPolicy):
     """A C172 policy flying behind a :class:`ReferenceGovernor`; same ``act`` as the policy."""
 
-    batched = True
-
     def __init__(self, policy: Any, config: GovernorConfig | None = None) -> None:
-        self.policy = policy
+        super().__init__(policy)
         self.governor = ReferenceGovernor(config)
-
-    @property
-    def name(self) -> str:
-        return self.policy.name
-
-    @property
-    def metadata(self) -> dict[str, Any]:
-        return self.policy.metadata
 
     def reset(self) -> None:
         self.governor.reset()
 
-    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        obs = np.asarray(obs, dtype=np.float32)
-        single = obs.ndim == 1
-        governed = self.governor(obs[None] if single else obs)
-        action = self.policy.act(governed, deterministic=deterministic)
-        return action[0] if single else action
+    def _act(self, batch: np.ndarray, deterministic: bool) -> np.ndarray:
+        return self.policy.act(self.governor(batch), deterministic=deterministic)
 
 
 class GovernedVectorEnv(gym.vector.VectorWrapper):

@@ -35,8 +35,7 @@ class Waypoint:
 
 
 # From the seed task's random start (+-300 ft, +-45 deg around 164 deg / 6000 ft): a 90 deg
-# turn, a 300 ft climb, then back to the start's target. The policy's governor releases each
-# change at 3 deg/s, 300 ft/min up and 500 ft/min down (docs/agent.md).
+# turn, a 300 ft climb, then back to the start's target.
 MISSION = (
     Waypoint(30.0, AgentTarget(heading_deg=254.0)),
     Waypoint(80.0, AgentTarget(altitude_ft=6300.0)),

@@ -30,6 +30,7 @@ from torch.distributions import Distribution
 from agent.governor import GovernedPolicy, GovernorConfig
 from agent.networks import NetworkConfig, make_actor
 from agent.normalization import RunningNormalizer
+from agent.residual import ResidualConfig, ResidualPolicy
 
 POLICY_FORMAT = "skybridge-gaussian-policy/1"
 BERNOULLI_POLICY_FORMAT = "skybridge-bernoulli-policy/1"
@@ -171,15 +172,21 @@ def _loader(policy_class: type[Policy]) -> Callable[[dict[str, Any]], Policy]:
 
 
 def _load_gaussian(state: dict[str, Any]) -> Policy:
-    """A Gaussian policy, behind the governor it was trained with if its file names one."""
+    """A Gaussian policy, flying behind the governor or on the PID it was trained with if its
+    file names one."""
     policy = _loader(GaussianPolicy)(state)
-    governor = state["metadata"].get("governor")
-    if governor is None:
-        return policy
-    try:
-        return GovernedPolicy(policy, GovernorConfig(**governor))
-    except TypeError as exc:  # a setting this version does not know
-        raise ValueError(f"the policy's governor settings {governor} are invalid: {exc}") from None
+    for key, wrapper, config in (
+        ("governor", GovernedPolicy, GovernorConfig),
+        ("residual", ResidualPolicy, ResidualConfig),
+    ):
+        settings = state["metadata"].get(key)
+        if settings is None:
+            continue
+        try:
+            return wrapper(policy, config(**settings))
+        except TypeError as exc:  # a setting this version does not know
+            raise ValueError(f"the policy's {key} settings {settings} are invalid: {exc}") from None
+    return policy
 
 
 def _load_maddpg(state: dict[str, Any]) -> Any:

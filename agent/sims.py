@@ -14,6 +14,7 @@ import numpy as np
 import sim
 from agent.governor import GovernorConfig
 from agent.onpolicy import Shaping, info_flags
+from agent.residual import ACT_DIM, ResidualConfig
 from sim.c172 import OBSERVATION_INDEX
 from sim.drone import VARIANTS as DRONE_VARIANTS
 
@@ -39,28 +40,39 @@ C172_OBSERVATION_BOUNDS = (
     (-45.0, 45.0),  # heading error
 )
 C172_MAGNITUDES = ((6, 7),)  # ground speed, which says how much energy a climb has left
+# A residual policy also sees the PID's 4 controls (agent.residual.residual_inputs).
+C172_RESIDUAL_OBSERVATION_BOUNDS = C172_OBSERVATION_BOUNDS + (_FREE,) * ACT_DIM
 
 
-def c172_progress(previous: np.ndarray, current: np.ndarray, infos: dict[str, Any]) -> np.ndarray:
-    """Reward progress towards the target, up to a standard rate: the step's reduction of
-    ``|altitude error|`` per :data:`C172_PROGRESS_ALTITUDE_FT` plus that of ``|heading error|``
-    per :data:`C172_PROGRESS_HEADING_DEG`, each at most :data:`C172_PROGRESS_CAP` a step.
+@dataclass(frozen=True)
+class C172Progress:
+    """Reward progress towards the target, up to a rate: the step's reduction of
+    ``|altitude error|`` per ``altitude_ft`` plus that of ``|heading error|`` per
+    ``heading_deg``, each at most its cap a step.
 
     The env's reward, ``exp(-|e| / scale)``, is flat far from the target: 1000 ft below it, a
     climb earns nothing within the 10 s the discount looks ahead, so nothing teaches the policy
     to climb after a large target step. The progress term has the same slope everywhere and
     sums over an episode to at most ``(|e_start| - |e_end|) / scale``: it is bounded, and cannot
-    be farmed by oscillating. The cap (a 500 ft/min climb, a 3 deg/s turn) removes any gain
-    from manoeuvring harder than a standard rate, which would otherwise teach steep banks and
-    zoom climbs. Moving away from the target costs in full. A step on which the target changed
-    earns nothing (the errors before and after refer to different targets). Training only:
-    evaluations use the env's reward and figures.
+    be farmed by oscillating. The cap removes any gain from manoeuvring harder than its rate,
+    which would otherwise teach steep banks and zoom climbs. Moving away from the target costs
+    in full. A step on which the target changed earns nothing (the errors before and after
+    refer to different targets). Training only: evaluations use the env's reward and figures.
     """
-    altitude = (np.abs(previous[:, 9]) - np.abs(current[:, 9])) / C172_PROGRESS_ALTITUDE_FT
-    heading = (np.abs(previous[:, 10]) - np.abs(current[:, 10])) / C172_PROGRESS_HEADING_DEG
-    progress = np.minimum(altitude, C172_PROGRESS_CAP) + np.minimum(heading, C172_PROGRESS_CAP)
-    changed = info_flags(infos, "target_changed", len(progress))
-    return np.where(changed, 0.0, progress)
+
+    altitude_ft: float
+    heading_deg: float
+    altitude_cap: float
+    heading_cap: float
+
+    def __call__(
+        self, previous: np.ndarray, current: np.ndarray, infos: dict[str, Any]
+    ) -> np.ndarray:
+        altitude = (np.abs(previous[:, 9]) - np.abs(current[:, 9])) / self.altitude_ft
+        heading = (np.abs(previous[:, 10]) - np.abs(current[:, 10])) / self.heading_deg
+        progress = np.minimum(altitude, self.altitude_cap) + np.minimum(heading, self.heading_cap)
+        changed = info_flags(infos, "target_changed", len(progress))
+        return np.where(changed, 0.0, progress)
 
 
 def c172_slow_flight(obs: np.ndarray) -> np.ndarray:
@@ -77,9 +89,16 @@ def c172_slow_flight(obs: np.ndarray) -> np.ndarray:
     return C172_SLOW_PENALTY * np.clip(deficit, 0.0, 1.0)
 
 
-def c172_shaping(previous: np.ndarray, current: np.ndarray, infos: dict[str, Any]) -> np.ndarray:
+@dataclass(frozen=True)
+class C172Shaping:
     """The C172's training-only reward terms: progress towards the target, less slow flight."""
-    return c172_progress(previous, current, infos) - c172_slow_flight(current)
+
+    progress: C172Progress
+
+    def __call__(
+        self, previous: np.ndarray, current: np.ndarray, infos: dict[str, Any]
+    ) -> np.ndarray:
+        return self.progress(previous, current, infos) - c172_slow_flight(current)
 
 
 C172_MIN_GROUND_SPEED_FPS = 130.0  # 77 kt, above the best-rate-of-climb speed
@@ -90,6 +109,16 @@ C172_SLOW_PENALTY = 0.1
 C172_PROGRESS_ALTITUDE_FT = 0.833 / 0.02
 C172_PROGRESS_HEADING_DEG = 0.3 / 0.02
 C172_PROGRESS_CAP = 0.02
+c172_progress = C172Progress(
+    C172_PROGRESS_ALTITUDE_FT, C172_PROGRESS_HEADING_DEG, C172_PROGRESS_CAP, C172_PROGRESS_CAP
+)
+
+# The residual policy starts from the PID's flight (552 ft/min climbs, 564 ft/min descents,
+# 3.95 deg/s turns), so its progress pays up to faster rates: a 1200 ft/min climb or descent
+# (2 ft a step) earns 0.06 a step, a 4.5 deg/s turn 0.02.
+C172_RESIDUAL_PROGRESS = C172Progress(
+    altitude_ft=2.0 / 0.06, heading_deg=0.45 / 0.02, altitude_cap=0.06, heading_cap=0.02
+)
 
 
 @dataclass(frozen=True)
@@ -106,6 +135,9 @@ class AgentSim:
     shaping: Shaping | None = None
     # Policies fly behind this governor, in training and after (saved with the policy).
     governor: GovernorConfig | None = None
+    # Or as a residual on the PID baseline, in training and after (saved with the policy).
+    residual: ResidualConfig | None = None
+    bridge_sim: str = ""  # the sim the bridges serve, if not ``name``
     algos: tuple[str, ...] = ("a2c", "ppo")
     settings: dict[str, dict[str, Any]] = field(default_factory=dict)
     variants: tuple[str, ...] = ()  # empty: make_envs checks the variant itself
@@ -155,11 +187,26 @@ AGENT_SIMS: dict[str, AgentSim] = {
         make_envs=_c172_envs,
         observation_bounds=C172_OBSERVATION_BOUNDS,
         magnitudes=C172_MAGNITUDES,
-        shaping=c172_shaping,
+        shaping=C172Shaping(c172_progress),
         governor=GovernorConfig(),
         # A2C's default 7e-4 held the seed task at 93.7 % in band after 600 k steps; 1e-3
         # reached the criterion at 450 k (bench/train_c172.py, seed 0; docs/agent.md).
         settings={"a2c": {"learning_rate": 1e-3}},
+    ),
+    "c172-residual": AgentSim(
+        name="c172-residual",
+        train_variant="steps-short",
+        make_envs=_c172_envs,
+        observation_bounds=C172_RESIDUAL_OBSERVATION_BOUNDS,
+        magnitudes=C172_MAGNITUDES,
+        shaping=C172Shaping(C172_RESIDUAL_PROGRESS),
+        residual=ResidualConfig(),
+        bridge_sim="c172",
+        # CAPS by absolute change keeps the residual as smooth as the PID (docs/agent.md).
+        settings={
+            algo: {"smoothness_norm": "l1", "temporal_smoothness": 1.0, "spatial_smoothness": 0.3}
+            for algo in ("a2c", "ppo")
+        },
     ),
     "drone": AgentSim(
         name="drone",

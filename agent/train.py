@@ -47,6 +47,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from agent import maddpg
 from agent.governor import GovernedVectorEnv
 from agent.plots import plot_training
+from agent.residual import ResidualVectorEnv, residual_metadata
 from agent.sims import AGENT_SIMS, parse_agent_sim
 from agent.trainer import ALGORITHMS, Trainer, load_checkpoint, make_config
 from bridge.cli import add_bus_arguments, bus_argv, open_bus_session, stop_on_signals
@@ -78,8 +79,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="c172",
         metavar="NAME[:VARIANT]",
         help="sim and task variant to train on (default c172, on its "
-        f"{AGENT_SIMS['c172'].train_variant!r} task, or any C172 task; "
-        "drone: its 'random' spawn, or 'fixed-spawn'; swarm:exp1 ... swarm:exp10)",
+        f"{AGENT_SIMS['c172'].train_variant!r} task, or any C172 task; c172-residual: the "
+        "same, as a correction on the PID baseline's controls; drone: its 'random' spawn, "
+        "or 'fixed-spawn'; swarm:exp1 ... swarm:exp10)",
     )
     parser.add_argument(
         "--algo",
@@ -209,7 +211,7 @@ def build(
         num_envs = config.num_envs
     if args.remote:
         envs = RemoteVectorEnv(
-            agent_sim.name,
+            agent_sim.bridge_sim or agent_sim.name,
             num_envs,
             session=session,
             prefix=args.prefix,
@@ -220,6 +222,8 @@ def build(
         envs = agent_sim.make_envs(variant, num_envs)
     if agent_sim.governor is not None:
         envs = GovernedVectorEnv(envs, agent_sim.governor)
+    if agent_sim.residual is not None:
+        envs = ResidualVectorEnv(envs, agent_sim.residual)
     stack.callback(envs.close)
     if args.resume:
         return Trainer.from_state(state, envs, agent_sim.shaping), session
@@ -304,8 +308,11 @@ def run(args: argparse.Namespace) -> int:
             trainer.train(args.steps, on_update, should_stop=stop.is_set)
         trainer.save_checkpoint(checkpoint)
         metadata = {"name": f"{args.sim}-{trainer.algo}"}
-        if isinstance(getattr(trainer, "envs", None), GovernedVectorEnv):
-            metadata["governor"] = dataclasses.asdict(trainer.envs.governor.config)
+        envs = getattr(trainer, "envs", None)
+        if isinstance(envs, GovernedVectorEnv):
+            metadata["governor"] = dataclasses.asdict(envs.governor.config)
+        if isinstance(envs, ResidualVectorEnv):
+            metadata["residual"] = residual_metadata(envs.config)
         policy = trainer.save_policy(args.run_dir / POLICY_NAME, **metadata)
         if args.export is not None:
             trainer.save_policy(args.export, **metadata)

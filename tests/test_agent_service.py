@@ -18,6 +18,7 @@ import pytest
 from agent.fly import Autopilot
 from agent.governor import GovernedPolicy
 from agent.policy import load_file, load_policy
+from agent.residual import ResidualPolicy
 from agent.service import MODE_VARIABLE
 from agent.sims import AGENT_SIMS
 from agent.trainer import CHECKPOINT_FORMAT
@@ -191,6 +192,31 @@ def test_train_over_the_bus_publishes_metrics(tmp_path, router_endpoint, hosted)
     assert any(m.episodes > 0 for m in received)  # 2 s episodes end within the run
     subscriber.undeclare()
     session.close()
+    # The policy flies behind the governor it was trained with.
+    policy = load_policy(tmp_path / "policy.pt")
+    assert isinstance(policy, GovernedPolicy)
+    assert policy.governor.config == AGENT_SIMS["c172"].governor
+
+
+def test_a_residual_policy_trains_over_the_bus_on_the_c172_bridges(
+    tmp_path, router_endpoint, hosted
+):
+    hosted("residual-trainee", 2, episode_s=2.0)
+    result = subprocess.run(
+        skybridge(
+            "agent", "train", "--remote", "--steps", "64", "--run-dir", str(tmp_path), "--quiet",
+            "--connect", router_endpoint, *TRAIN_FAST, "--sim", "c172-residual",
+        ),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "on c172-residual over the bus" in result.stderr
+    policy = load_policy(tmp_path / "policy.pt")
+    assert isinstance(policy, ResidualPolicy)
+    assert policy.config == AGENT_SIMS["c172-residual"].residual
+    assert policy.metadata["global_step"] == 64
 
 
 def test_service_runs_the_mode_its_environment_variable_names(
@@ -293,10 +319,10 @@ def test_the_documented_policy_command_runs_in_short_form(tmp_path):
     assert result.returncode == 0, result.stdout + result.stderr
     policy = load_policy(out)
     assert policy.metadata["global_step"] == 2048
-    assert policy.name == "c172-ppo"
-    # The policy flies behind the governor it was trained with.
-    assert isinstance(policy, GovernedPolicy)
-    assert policy.governor.config == AGENT_SIMS["c172"].governor
+    assert policy.name == "c172-residual-ppo"
+    # The policy flies on the PID it was trained with.
+    assert isinstance(policy, ResidualPolicy)
+    assert policy.config == AGENT_SIMS["c172-residual"].residual
 
 
 def test_eval_record_flies_every_episode_through_the_bus_into_one_mcap(tmp_path):

@@ -258,7 +258,7 @@ def test_a_vehicle_whose_bridge_did_not_answer_gets_its_telemetry_later(router_e
 
 def test_do_change_altitude_is_acknowledged_and_flown(router_endpoint, hosted):
     """The shipped policy flies the aircraft in real time (speed 1); DO_CHANGE_ALTITUDE
-    commands 150 ft higher, which its governor releases at 300 ft/min."""
+    commands 150 ft higher."""
     with flying(router_endpoint, hosted) as (gcs, _, _, _):
         receive(gcs, "HEARTBEAT", custom_mode=MODE_AUTOPILOT)
         ack = command(gcs, mav.MAV_CMD_DO_CHANGE_ALTITUDE, 6150 * FT, mav.MAV_FRAME_GLOBAL)

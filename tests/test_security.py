@@ -342,8 +342,9 @@ def test_a_bad_zenoh_config_is_a_clear_error(tmp_path, capsys, command, text, me
         path.write_text(text)
     argv = [word.format(tmp=tmp_path) for word in command]
     assert main([*argv, "--zenoh-config", str(path)]) == 2
-    err = " ".join(capsys.readouterr().err.split())  # rich wraps long lines
+    err = capsys.readouterr().err
     assert "error:" in err
-    assert message in err
+    # rich wraps long lines, inside a long path too: compare without any whitespace.
+    assert message.replace(" ", "") in "".join(err.split())
     assert "Traceback" not in err
     assert ".rs:" not in err  # Zenoh's Rust source location is trimmed

@@ -133,7 +133,9 @@ def test_up_runs_the_stack_flies_the_mission_and_stops_by_itself(tmp_path):
 
     assert "stopping everything in order (end of flight)" in output
     assert stop_lines(output) == list(STOP_ORDER)
-    table = output[output.index("skybridge up: c172-ppo flies the mission, 40x real time") :]
+    table = output[
+        output.index("skybridge up: c172-residual-ppo flies the mission, 40x real time") :
+    ]
     for service in STOP_ORDER:
         assert re.search(rf"^│ {service} +│ stopped", table, flags=re.MULTILINE), service
     (run,) = tmp_path.glob("runs/up-*")  # the default output folder
