@@ -5,8 +5,9 @@ c172x PID autopilot's controls (:class:`sim.baseline.PIDAutopilot`) plus a bound
 from the learned Gaussian policy, ``u = clip(u_pid + scale * clip(r, -1, 1), -1, 1)`` per
 control. The policy sees the 11 states and the PID's 4 controls (which carry the PID's
 integrators). Its mean head starts near zero, so training starts from the PID's flight (no
-crashes, no search for the trim) and spends its steps on what the PID does not do: bank and
-climb faster than its fixed limits, and descend faster.
+crashes, no search for the trim) and spends its steps on what the PID's fixed limits leave:
+it learns to turn faster; climbs and descents stay at the PID's rates, which its
+vertical-speed loop holds against any bounded offset (docs/agent.md).
 
 :class:`ResidualVectorEnv` wraps training envs (local or :class:`bridge.client.RemoteVectorEnv`)
 in this; :class:`ResidualPolicy` flies a trained policy the same way (``agent.load_policy``

@@ -43,7 +43,8 @@ def test_a_zero_residual_flies_exactly_the_pid_and_restarts_it_at_every_episode(
             for row in range(2):
                 if ended[row]:  # next-step autoreset: this step reset the row
                     pids[row].reset()
-                    (expected[row], _), reward, resets = singles[row].reset(), 0.0, resets + 1
+                    expected[row], _ = singles[row].reset()
+                    reward, resets = 0.0, resets + 1
                 else:
                     expected[row], reward, *_ = singles[row].step(controls[row])
                 assert rewards[row] == pytest.approx(reward, abs=1e-6), step
