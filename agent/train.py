@@ -1,7 +1,9 @@
 """``skybridge agent train``: train an on-policy agent, in-process or over the bus, or MADDPG
 on the swarm sim's batched worlds.
 
-The C172 learns with a2c or ppo, the drone with reinforce, ac, gae or ppo (agent.trainer), the
+The C172 learns with a2c or ppo, flying the controls behind a reference governor (``--sim
+c172``) or as a correction on the PID baseline's controls (``--sim c172-residual``, the
+shipped policy; agent.residual); the drone with reinforce, ac, gae or ppo (agent.trainer); the
 swarm (``--sim swarm:exp1`` ... ``swarm:exp10``) with maddpg (agent.maddpg).
 
 Writes into the run folder (default ``runs/train-<algo>-<time>``):
