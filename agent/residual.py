@@ -17,7 +17,6 @@ a batch and restart a row's PID at its episode start.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -26,9 +25,10 @@ import numpy as np
 
 from agent.wrapped_policy import WrappedPolicy
 from sim.baseline import PIDAutopilot
+from sim.c172 import ACTION_FIELDS
 from sim.tasks import is_finite_number
 
-ACT_DIM = 4
+ACT_DIM = len(ACTION_FIELDS)
 
 
 @dataclass(frozen=True)
@@ -133,8 +133,3 @@ class ResidualVectorEnv(gym.vector.VectorWrapper):
         self._pid_actions = self.pids(obs, fresh=self._ended)
         self._ended = np.logical_or(terminated, truncated)
         return residual_inputs(obs, self._pid_actions), rewards, terminated, truncated, infos
-
-
-def residual_metadata(config: ResidualConfig) -> dict[str, Any]:
-    """The ``residual`` entry of a policy file's metadata."""
-    return {**dataclasses.asdict(config), "scale": list(config.scale)}

@@ -49,7 +49,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from agent import maddpg
 from agent.governor import GovernedVectorEnv
 from agent.plots import plot_training
-from agent.residual import ResidualVectorEnv, residual_metadata
+from agent.residual import ResidualVectorEnv
 from agent.sims import AGENT_SIMS, parse_agent_sim
 from agent.trainer import ALGORITHMS, Trainer, load_checkpoint, make_config
 from bridge.cli import add_bus_arguments, bus_argv, open_bus_session, stop_on_signals
@@ -314,7 +314,7 @@ def run(args: argparse.Namespace) -> int:
         if isinstance(envs, GovernedVectorEnv):
             metadata["governor"] = dataclasses.asdict(envs.governor.config)
         if isinstance(envs, ResidualVectorEnv):
-            metadata["residual"] = residual_metadata(envs.config)
+            metadata["residual"] = dataclasses.asdict(envs.config)
         policy = trainer.save_policy(args.run_dir / POLICY_NAME, **metadata)
         if args.export is not None:
             trainer.save_policy(args.export, **metadata)

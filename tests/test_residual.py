@@ -17,7 +17,6 @@ from agent.residual import (
     ResidualVectorEnv,
     applied_controls,
     residual_inputs,
-    residual_metadata,
 )
 from agent.sims import C172_RESIDUAL_OBSERVATION_BOUNDS
 from sim.baseline import PIDAutopilot
@@ -89,7 +88,7 @@ def _residual_policy_file(path, residual_settings, bias: float = 0.0):
 
 def test_a_residual_policy_file_flies_on_the_pid_it_was_trained_with(tmp_path):
     config = ResidualConfig(scale=(0.1, 0.1, 0.1, 0.2))
-    policy = load_policy(_residual_policy_file(tmp_path / "r.pt", residual_metadata(config), 0.5))
+    policy = load_policy(_residual_policy_file(tmp_path / "r.pt", dataclasses.asdict(config), 0.5))
     assert isinstance(policy, ResidualPolicy)
     assert policy.config == config
     env, pid = C172Env(**TASK), PIDAutopilot()
