@@ -35,7 +35,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/scaleout.py
 	$(BIN)/python bench/soak.py
 
-# The shipped policy: PPO, seed 0, a residual on the PID baseline's controls, on three target
+# The shipped policy: PPO, seed 0, a residual on the PID baseline's set-points, on three target
 # steps in four-minute episodes from the seed task's start (deterministic on one machine: the
 # same command writes the same file there).
 POLICY_RUN ?= runs/policy-c172

@@ -14,7 +14,7 @@ import numpy as np
 import sim
 from agent.governor import GovernorConfig
 from agent.onpolicy import Shaping, info_flags
-from agent.residual import ACT_DIM, ResidualConfig
+from agent.residual import ResidualConfig
 from sim.c172 import OBSERVATION_INDEX
 from sim.drone import VARIANTS as DRONE_VARIANTS
 
@@ -40,8 +40,6 @@ C172_OBSERVATION_BOUNDS = (
     (-45.0, 45.0),  # heading error
 )
 C172_MAGNITUDES = ((6, 7),)  # ground speed, which says how much energy a climb has left
-# A residual policy also sees the PID's 4 controls (agent.residual.residual_inputs).
-C172_RESIDUAL_OBSERVATION_BOUNDS = C172_OBSERVATION_BOUNDS + (_FREE,) * ACT_DIM
 
 
 @dataclass(frozen=True)
@@ -115,9 +113,11 @@ c172_progress = C172Progress(
 
 # The residual policy starts from the PID's flight (552 ft/min climbs, 564 ft/min descents,
 # 3.95 deg/s turns), so its progress pays up to faster rates: a 1200 ft/min climb or descent
-# (2 ft a step) earns 0.06 a step, a 4.5 deg/s turn 0.02.
+# (2 ft a step) earns 0.06 a step, a 6.75 deg/s turn 0.0675. A degree of heading pays as much
+# as 3.3 ft of altitude: paid less, the policy learned to climb harder and barely to bank
+# harder (docs/agent.md, runs p1-p12).
 C172_RESIDUAL_PROGRESS = C172Progress(
-    altitude_ft=2.0 / 0.06, heading_deg=0.45 / 0.02, altitude_cap=0.06, heading_cap=0.02
+    altitude_ft=2.0 / 0.06, heading_deg=10.0, altitude_cap=0.06, heading_cap=0.0675
 )
 
 
@@ -197,7 +197,7 @@ AGENT_SIMS: dict[str, AgentSim] = {
         name="c172-residual",
         train_variant="steps-short",
         make_envs=_c172_envs,
-        observation_bounds=C172_RESIDUAL_OBSERVATION_BOUNDS,
+        observation_bounds=C172_OBSERVATION_BOUNDS,
         magnitudes=C172_MAGNITUDES,
         shaping=C172Shaping(C172_RESIDUAL_PROGRESS),
         residual=ResidualConfig(),

@@ -2,8 +2,8 @@
 on the swarm sim's batched worlds.
 
 The C172 learns with a2c or ppo, flying the controls behind a reference governor (``--sim
-c172``) or as a correction on the PID baseline's controls (``--sim c172-residual``, the
-shipped policy; agent.residual); the drone with reinforce, ac, gae or ppo (agent.trainer); the
+c172``) or as a learned outer loop on the PID baseline (``--sim c172-residual``, the shipped
+policy; agent.residual); the drone with reinforce, ac, gae or ppo (agent.trainer); the
 swarm (``--sim swarm:exp1`` ... ``swarm:exp10``) with maddpg (agent.maddpg).
 
 Writes into the run folder (default ``runs/train-<algo>-<time>``):
@@ -82,7 +82,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="NAME[:VARIANT]",
         help="sim and task variant to train on (default c172, on its "
         f"{AGENT_SIMS['c172'].train_variant!r} task, or any C172 task; c172-residual: the "
-        "same, as a correction on the PID baseline's controls; drone: its 'random' spawn, "
+        "same, as a learned outer loop on the PID baseline; drone: its 'random' spawn, "
         "or 'fixed-spawn'; swarm:exp1 ... swarm:exp10)",
     )
     parser.add_argument(

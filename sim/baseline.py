@@ -82,8 +82,19 @@ class PIDAutopilot:
         self._speed_fps: float | None = None
         self._bank_cmd: float | None = None
 
-    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        """The action for one observation (``deterministic`` is accepted for interface parity)."""
+    def act(
+        self,
+        obs: np.ndarray,
+        deterministic: bool = True,
+        bank_offset_deg: float = 0.0,
+        climb_offset_fps: float = 0.0,
+    ) -> np.ndarray:
+        """The action for one observation (``deterministic`` is accepted for interface parity).
+
+        The offsets move the inner loops' set-points: the bank command (after its lag) and the
+        vertical-speed command (after its cap). An outer loop of its own, such as a learned
+        residual (agent.residual), flies through them and the inner loops track it.
+        """
         g = self.gains
         o = [float(v) for v in obs]
         p, q = o[_IDX["roll_rate"]], o[_IDX["pitch_rate"]]
@@ -101,10 +112,12 @@ class PIDAutopilot:
         self._bank_cmd += (bank_target - self._bank_cmd) * (
             1.0 - math.exp(-g.bank_lag_per_s * self.dt)
         )
-        bank_error = self._bank_cmd - roll
+        bank_error = self._bank_cmd + bank_offset_deg - roll
         aileron = g.roll_kp * bank_error + self._roll_i(bank_error) - g.roll_kd * p
 
-        climb_cmd = _clip(g.climb_per_altitude_error * altitude_error, g.max_climb_fps)
+        climb_cmd = (
+            _clip(g.climb_per_altitude_error * altitude_error, g.max_climb_fps) + climb_offset_fps
+        )
         climb_error = climb_cmd - (-v_d)
         pitch_cmd = _clip(
             g.pitch_per_climb_error * climb_error + self._climb_i(climb_error), g.max_pitch_cmd_deg

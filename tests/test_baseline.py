@@ -43,3 +43,20 @@ def test_pid_is_deterministic_given_the_same_observations(make_env):
     first = fly_episode(env, PIDAutopilot(), seed=3, agent_hz=env.task.agent_hz)
     second = fly_episode(env, PIDAutopilot(), seed=3, agent_hz=env.task.agent_hz)
     assert first.rewards == second.rewards
+
+
+def test_the_set_point_offsets_move_where_the_pid_holds_the_aircraft(make_env):
+    """A steady climb offset c holds the aircraft where 0.15 /s * error + c = 0, 33 ft above
+    the target for 5 ft/s; a steady bank offset b holds it where the bank target (1 deg per deg
+    of heading error) cancels it, 10 deg off the target heading for 10 deg."""
+    env = make_env("hold-trimmed", episode_s=120.0)
+    pid = PIDAutopilot()
+    obs, _ = env.reset(seed=0)
+    for _ in range(env.task.max_steps):
+        action = pid.act(obs, bank_offset_deg=10.0, climb_offset_fps=5.0)
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            break
+    assert not terminated
+    assert obs[9] == pytest.approx(-5.0 / 0.15, abs=4.0)  # altitude error = target - altitude
+    assert obs[10] == pytest.approx(-10.0, abs=1.0)
