@@ -60,7 +60,7 @@ swarm-policies: $(STAMP)
 	done
 
 # The shipped drone policies, one per algorithm, seed 0, on the random platform and spawn, each
-# for its budget in agent.sims.DRONE_STEPS unless DRONE_STEPS is set (deterministic: the same
+# for its budget in agent.agent_sims.DRONE_STEPS unless DRONE_STEPS is set (deterministic: the same
 # command writes the same files). The actor-critic updates every 64 steps: checkpoints every
 # 1000 updates, not the default 50, or writing them takes longer than the training.
 DRONE_POLICY_DIR ?= agent/policies

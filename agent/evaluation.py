@@ -17,34 +17,8 @@ must then keep no state across steps: one instance serves every episode of the c
 is deterministic given the seed, so this gives the same flights as one episode at a time
 (as long as the policy maps each row of a batch exactly as it maps that row alone).
 
-Per-episode figures, from the log of every step (row ``k``: the state after action ``k``, the
-target then in force, the env's in-band flag and whether the target changed on that step).
-Rows whose state is not finite (the failing step of a ``non_finite_state`` crash) are dropped
-first.
-
-* ``crashed``: the episode terminated (altitude floor, ground contact, loss of control or a
-  non-finite state) instead of reaching its time limit.
-* ``in_band_pct``: % of steps inside both bands at once, +-10 ft and +-15 deg (the env's
-  ``info["in_band"]``; a failing step is never in band).
-* ``heading_5deg_pct``: % of steps with ``|heading error| <= 5`` deg.
-* ``altitude_rms_ft``, ``heading_rms_deg``: root mean square of the observed altitude error and
-  (wrapped) heading error over all steps.
-* ``max_bank_deg``: the largest ``|roll|``.
-* ``smoothness``: mean over steps ``k >= 1`` and the 4 controls of ``|a_k - a_(k-1)|``, the
-  actions as applied (clipped to [-1, 1]); lower is smoother.
-* ``responses``: one per commanded target change (``info["target_changed"]``). In a scenario
-  without target steps (S1) the episode start is the one response instead, timed from t = 0.
-  A response's segment runs from its change to the next change or the episode's end.
-
-  - ``settle_s``: time from the change (the time of the first step that sees the new target,
-    or 0 for the episode start) to the first step from which the aircraft stays in band until
-    the segment ends; ``settled`` is false (and ``settle_s`` is ``None``) when the segment's
-    last step is out of band, so an episode that crashes never settles its last response.
-  - ``altitude_overshoot_ft``, ``heading_overshoot_deg``: the largest excursion past the new
-    target in the direction the aircraft had to go (the sign of the error on the segment's
-    first step), ``max(0, max(-sign(e_0) * e))`` over the segment, 0 if never past. The heading
-    error is unwrapped along the segment, so a turn through +-180 stays continuous; a turn the
-    long way round counts as no overshoot.
+Per-episode figures (:class:`sim.flight.EpisodeFigures`) are defined once, in :mod:`sim.flight`,
+and ``skybridge up`` and ``agent fly`` report the same.
 
 Aggregates over a scenario's episodes (:class:`Figures`): ``crashes`` (count),
 ``in_band_pct`` and ``heading_5deg_pct`` (means over episodes), ``altitude_rms_ft`` and
@@ -91,20 +65,17 @@ from rich.progress import Progress
 from rich.table import Table
 
 from bridge.client import RemoteEnv
+from bridge.embedded import hosted_bridge
 from bridge.protocol import DEFAULT_PREFIX
-from bridge.server import Bridge
 from bridge.session import open_session
-from bridge.sims import SIMS
 from sim.baseline import PIDAutopilot
 from sim.c172 import C172Env
-from sim.flight import FlightLog, Policy, fly_episode
+from sim.flight import EpisodeFigures, Policy, episode_figures, fly_batch, fly_episode
 from sim.tasks import make_task
 
 PolicyLoader = Callable[[str], Policy]
-HEADING_TIGHT_DEG = 5.0
 SMOOTHNESS_TOLERANCE = 0.2  # the policy may be up to 20 % rougher than the baseline
 _CHUNK_EPISODES = 10  # seeds per chunk, whatever the workers: the same batches, the same bits
-_ALT, _HDG, _ROLL = 9, 10, 5  # observation columns (sim/c172.py)
 
 
 @dataclass(frozen=True)
@@ -145,35 +116,6 @@ class PolicySpec:
 
 
 PID_BASELINE = PolicySpec("pid")
-
-
-@dataclass(frozen=True)
-class StepResponse:
-    """How one commanded target change (or, in S1, the episode start) was flown."""
-
-    start_s: float
-    settled: bool
-    settle_s: float | None
-    altitude_overshoot_ft: float
-    heading_overshoot_deg: float
-
-
-@dataclass(frozen=True)
-class EpisodeFigures:
-    """One episode's figures (see the module docstring for each definition)."""
-
-    seed: int
-    outcome: str
-    crashed: bool
-    steps: int
-    duration_s: float
-    in_band_pct: float
-    heading_5deg_pct: float
-    altitude_rms_ft: float
-    heading_rms_deg: float
-    max_bank_deg: float
-    smoothness: float
-    responses: tuple[StepResponse, ...]
 
 
 @dataclass(frozen=True)
@@ -250,63 +192,6 @@ class SuiteResult:
 
 
 # -- figures --------------------------------------------------------------------------------
-
-
-def episode_figures(log: FlightLog, seed: int, from_start: bool) -> EpisodeFigures:
-    """The figures of one flown episode. ``from_start``: the episode start is the one response
-    (a task without target steps) instead of the commanded changes."""
-    obs = np.asarray(log.observations, dtype=np.float64)
-    finite = np.isfinite(obs).all(axis=1)
-    obs = obs[finite]
-    actions = np.clip(np.asarray(log.actions, dtype=np.float64)[finite], -1.0, 1.0)
-    in_band = np.asarray(log.in_band, dtype=bool)[finite]
-    changed = np.asarray(log.target_changed, dtype=bool)[finite]
-    time_s = log.time_s[finite]
-    starts = [0] if from_start else np.flatnonzero(changed).tolist()
-    ends = [*starts[1:], len(obs)] if starts else []  # a crash may come before any change
-    responses = tuple(
-        step_response(obs[a:b], in_band[a:b], time_s[a:b], 0.0 if from_start else time_s[a])
-        for a, b in zip(starts, ends, strict=True)
-    )
-    return EpisodeFigures(
-        seed=seed,
-        outcome=log.outcome,
-        crashed=log.terminated,
-        steps=len(obs),
-        duration_s=len(log.rewards) / log.agent_hz,
-        in_band_pct=100.0 * float(in_band.mean()),
-        heading_5deg_pct=100.0 * float(np.mean(np.abs(obs[:, _HDG]) <= HEADING_TIGHT_DEG)),
-        altitude_rms_ft=_rms(obs[:, _ALT]),
-        heading_rms_deg=_rms(obs[:, _HDG]),
-        max_bank_deg=float(np.max(np.abs(obs[:, _ROLL]))),
-        smoothness=float(np.mean(np.abs(np.diff(actions, axis=0)))) if len(actions) > 1 else 0.0,
-        responses=responses,
-    )
-
-
-def step_response(
-    obs: np.ndarray, in_band: np.ndarray, time_s: np.ndarray, start_s: float
-) -> StepResponse:
-    """Settle time and overshoots over one response's segment of rows (see the module doc)."""
-    outside = np.flatnonzero(~in_band)
-    settled = not outside.size or outside[-1] < len(in_band) - 1
-    settle_at = outside[-1] + 1 if outside.size else 0
-    return StepResponse(
-        start_s=float(start_s),
-        settled=bool(settled),
-        settle_s=float(time_s[settle_at] - start_s) if settled else None,
-        altitude_overshoot_ft=_overshoot(obs[:, _ALT]),
-        heading_overshoot_deg=_overshoot(np.unwrap(obs[:, _HDG], period=360.0)),
-    )
-
-
-def _overshoot(error: np.ndarray) -> float:
-    """The largest excursion past zero error away from the first error's side, or 0."""
-    return max(0.0, float(np.max(-np.sign(error[0]) * error)))
-
-
-def _rms(values: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(np.square(values))))
 
 
 def aggregate(episodes: Sequence[EpisodeFigures]) -> Figures:
@@ -419,48 +304,16 @@ def _chunk_envs(chunk: _Chunk, count: int, stack: ExitStack) -> list[gym.Env]:
     if chunk.router is None:
         envs = [chunk.scenario.make_env() for _ in range(count)]
     else:
-        session = open_session(connect=[chunk.router])
-        stack.callback(session.close)
         name = re.sub(r"[^A-Za-z0-9_.-]", "_", f"eval-{chunk.scenario.name}-{chunk.policy}")
         name = f"{name[:50]}-{chunk.seeds[0]}"
-        bridge = Bridge(session, SIMS["c172"], chunk.scenario.task, count, name, DEFAULT_PREFIX)
-        bridge.start()
-        stack.callback(bridge.close)
+        sim = f"c172:{chunk.scenario.task}"
+        stack.enter_context(hosted_bridge(sim, count, chunk.router, name, DEFAULT_PREFIX))
+        session = open_session(connect=[chunk.router])
+        stack.callback(session.close)
         envs = [RemoteEnv("c172", name, i, session=session) for i in range(count)]
     for env in envs:
         stack.callback(env.close)
     return envs
-
-
-def fly_batch(
-    envs: Sequence[gym.Env],
-    policy: Policy,
-    seeds: Sequence[int],
-    agent_hz: float,
-    options: dict[str, Any] | None = None,
-) -> list[FlightLog]:
-    """Fly one episode per env (C172 envs, local or bridged, stepping at ``agent_hz``), env
-    ``i`` reset with ``seeds[i]`` and ``options``, in lockstep: one ``policy.act`` call per
-    step on the ``(N, 11)`` batch of every env's latest observation.
-
-    The batch keeps its shape to the end (an ended episode's row stays, its action unused): a
-    policy's numerics may depend on the batch size (e.g. torch's matrix kernels), never on how
-    many episodes are still flying.
-    """
-    if hasattr(policy, "reset"):
-        policy.reset()
-    logs = [FlightLog(agent_hz=agent_hz) for _ in envs]
-    obs = np.stack(
-        [env.reset(seed=seed, options=options)[0] for env, seed in zip(envs, seeds, strict=True)]
-    )
-    flying = np.ones(len(envs), dtype=bool)
-    while flying.any():
-        actions = np.array(policy.act(obs.copy(), deterministic=True), dtype=np.float32)
-        for i in np.flatnonzero(flying):
-            obs[i], step_reward, terminated, truncated, info = envs[i].step(actions[i])
-            logs[i].record(obs[i].copy(), actions[i], step_reward, terminated, truncated, info)
-            flying[i] = not (terminated or truncated)
-    return logs
 
 
 def _chunks(

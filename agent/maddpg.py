@@ -44,7 +44,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from agent.policy import atomic_save, load_file
+from agent.save_util import atomic_save, load_file
 from sim.swarm import SOFT_ACTION_DIM, SwarmConfig, SwarmWorlds, action_to_force, agent_names
 
 POLICY_FORMAT = "skybridge-maddpg-policy/1"

@@ -229,7 +229,7 @@ def env_actions(space: gym.Space) -> Callable[[np.ndarray], np.ndarray]:
     return lambda actions: actions.astype(space.dtype)
 
 
-# (previous raw obs, raw obs, infos) -> a reward added to each env's: see agent.sims.
+# (previous raw obs, raw obs, infos) -> a reward added to each env's: see agent.agent_sims.
 Shaping = Callable[[np.ndarray, np.ndarray, dict[str, Any]], np.ndarray]
 
 

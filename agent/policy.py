@@ -16,8 +16,6 @@ drone's) with on/off bits, ints 0 or 1, one per switch.
 from __future__ import annotations
 
 import dataclasses
-import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -27,15 +25,21 @@ import torch
 from torch import nn
 from torch.distributions import Distribution
 
+from agent import maddpg
 from agent.governor import GovernedPolicy, GovernorConfig
 from agent.networks import NetworkConfig, make_actor
 from agent.normalization import RunningNormalizer
 from agent.residual import ResidualConfig, ResidualPolicy
+from agent.save_util import atomic_save, load_file
 
 POLICY_FORMAT = "skybridge-gaussian-policy/1"
 BERNOULLI_POLICY_FORMAT = "skybridge-bernoulli-policy/1"
 # The file format of each actor distribution (NetworkConfig.distribution).
 FORMATS = {"gaussian": POLICY_FORMAT, "bernoulli": BERNOULLI_POLICY_FORMAT}
+# The shipped policies (make policy, make drone-policies): the autopilot and the drone's PPO.
+SHIPPED_POLICIES = Path(__file__).parent / "policies"
+SHIPPED_C172_POLICY = SHIPPED_POLICIES / "c172.pt"
+SHIPPED_DRONE_POLICY = SHIPPED_POLICIES / "drone-ppo.pt"
 
 
 class Policy:
@@ -122,40 +126,6 @@ def save_policy(
     return atomic_save(state, path)
 
 
-def atomic_save(state: dict[str, Any], path: str | Path) -> Path:
-    """``torch.save`` to ``path`` so that a crash leaves either the old file or the new one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as file:
-            torch.save(state, file)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
-def load_file(path: str | Path, expected_format: str | tuple[str, ...]) -> dict[str, Any]:
-    """Load a Skybridge torch file of ``expected_format`` (one or several) safely; raise
-    ``ValueError`` for anything else."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: no such file")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise ValueError(f"{path}: not a readable Skybridge file ({exc})") from None
-    formats = (expected_format,) if isinstance(expected_format, str) else expected_format
-    if not isinstance(state, dict) or state.get("format") not in formats:
-        found = state.get("format") if isinstance(state, dict) else type(state).__name__
-        raise ValueError(f"{path}: expected a {' or '.join(formats)} file, found {found!r}")
-    return state
-
-
 def _loader(policy_class: type[Policy]) -> Callable[[dict[str, Any]], Policy]:
     def load(state: dict[str, Any]) -> Policy:
         network = NetworkConfig(**{**state["network"], "hidden": tuple(state["network"]["hidden"])})
@@ -189,18 +159,12 @@ def _load_gaussian(state: dict[str, Any]) -> Policy:
     return policy
 
 
-def _load_maddpg(state: dict[str, Any]) -> Any:
-    from agent.maddpg import load_maddpg  # agent.maddpg imports this module
-
-    return load_maddpg(state)
-
-
 # Each kind of policy file, by its format string: how to build the object that acts from the
 # loaded state. A new kind of policy adds its format here.
 POLICY_LOADERS: dict[str, Callable[[dict[str, Any]], Any]] = {
     POLICY_FORMAT: _load_gaussian,
     BERNOULLI_POLICY_FORMAT: _loader(BernoulliPolicy),
-    "skybridge-maddpg-policy/1": _load_maddpg,  # agent.maddpg.POLICY_FORMAT
+    maddpg.POLICY_FORMAT: maddpg.load_maddpg,
 }
 
 

@@ -33,8 +33,9 @@ from agent.a2c import A2C, A2CConfig
 from agent.networks import ActorCritic, NetworkConfig
 from agent.normalization import RunningNormalizer
 from agent.onpolicy import OnPolicyConfig, RolloutCollector, Shaping
-from agent.policy import atomic_save, load_file, save_policy
+from agent.policy import save_policy
 from agent.ppo import PPO, PPOConfig
+from agent.save_util import atomic_save, load_file
 
 CHECKPOINT_FORMAT = "skybridge-checkpoint/1"
 # Each algorithm: its config class (which picks the update rule) and its defaults.

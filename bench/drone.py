@@ -2,7 +2,7 @@
 then the env's throughput.
 
 Training: REINFORCE with a baseline, one-step actor-critic, actor-critic with GAE and PPO,
-each with its shipped settings and budget (agent.sims: DRONE_SETTINGS, DRONE_STEPS), seed 0,
+each with its shipped settings and budget (agent.agent_sims: DRONE_SETTINGS, DRONE_STEPS), seed 0,
 on the numpy batch with a random platform and spawn, one thread; the wall time is the whole
 ``Trainer.train`` call. Evaluation: 1000 seeded episodes (seeds 1000000..1000999, none of them
 seen in training: training resets draw from seeds 0.. of the batch's generators), random
@@ -31,9 +31,9 @@ from rich.console import Console
 from rich.table import Table
 
 import sim
+from agent.agent_sims import AGENT_SIMS
 from agent.landing import evaluate_landing
 from agent.policy import load_policy
-from agent.sims import AGENT_SIMS
 from agent.trainer import Trainer, make_config
 from sim.drone import DroneEnv
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 def bridge_command(router: str, name: str, count: int, *extra: str) -> list[str]:
     """``skybridge bridge`` hosting ``count`` instances as ``name``, joined to ``router``
     (``extra``: more options, e.g. ``--sim``)."""
-    command = [sys.executable, "-m", "sim.cli", "bridge", "--name", name, "--count", str(count)]
+    command = [sys.executable, "-m", "skybridge", "bridge", "--name", name, "--count", str(count)]
     return [*command, "--connect", router, *extra]
 
 

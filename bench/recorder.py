@@ -52,7 +52,7 @@ import torch
 import zenoh
 from hosts import start_bridge
 
-from agent.sims import C172_OBSERVATION_BOUNDS, c172_progress
+from agent.agent_sims import C172_OBSERVATION_BOUNDS, c172_progress
 from agent.trainer import Trainer, make_config
 from bridge.client import RemoteVectorEnv
 from bridge.protocol import DEFAULT_PREFIX as PREFIX

@@ -28,8 +28,8 @@ import numpy as np
 import torch
 from hosts import simulated_hosts
 
+from agent.agent_sims import AGENT_SIMS
 from agent.governor import GovernedVectorEnv
-from agent.sims import AGENT_SIMS
 from agent.trainer import Trainer, make_config
 from bridge.client import RemoteVectorEnv
 from bridge.session import open_session

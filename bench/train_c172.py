@@ -8,7 +8,7 @@ The wall time to the criterion counts training only. At the end, each final poli
 
 * ``ours-a2c``, ``ours-ppo``: :mod:`agent` with its defaults (``make_config``) and the C172's
   settings (``AGENT_SIMS["c172"].settings``, as ``skybridge agent train`` uses them), the C172
-  input bounds and progress shaping of :mod:`agent.sims`.
+  input bounds and progress shaping of :mod:`agent.agent_sims`.
 * ``sb3-a2c``, ``sb3-ppo``: ``stable_baselines3.A2C`` / ``PPO("MlpPolicy", env)`` with default
   settings on a ``DummyVecEnv`` of the same envs.
 * ``ours-ppo-bus``: our PPO over the bus: ``RemoteVectorEnv`` over two ``skybridge bridge``
@@ -38,9 +38,9 @@ from rich.console import Console
 from rich.table import Table
 
 import sim
+from agent.agent_sims import AGENT_SIMS, c172_progress
 from agent.evaluation import SCENARIOS, PolicySpec, evaluate, evaluate_suite, render_table
 from agent.policy import load_policy
-from agent.sims import AGENT_SIMS, c172_progress
 from agent.trainer import Trainer, make_config
 from bridge.client import RemoteVectorEnv
 from bridge.session import open_session

@@ -60,6 +60,17 @@ Finite = Annotated[float, Meta(ge=-1e15, le=1e15)]
 Index = Annotated[int, Meta(ge=0, lt=1 << 16)]
 Seed = Annotated[int, Meta(ge=0, le=(1 << 63) - 1)]
 Name = Annotated[str, Meta(pattern=r"^[A-Za-z0-9_.-]{1,64}$")]
+Count = Annotated[int, Meta(ge=0, le=(1 << 63) - 1)]  # steps, episodes, nanoseconds
+# An integer a double holds exactly: a 400-digit literal is refused here, not deep in a sim.
+Integer = Annotated[int, Meta(ge=-(1 << 53), le=1 << 53)]
+Number = bool | Integer | Finite
+# A telemetry value (and a sim's reset option): a number, a string, or a list of numbers (or of
+# lists of numbers, the swarm's positions). Typed to the last level, nothing nests deeper.
+TelemetryValue = Number | str | None | list[Number | list[Number]]
+Telemetry = dict[str, TelemetryValue]
+OptionValue = Number | str | None | list[Number | str]
+# Reset options: a sim's overrides, as nested as a task's sections (see sim.tasks.make_task).
+Options = dict[str, OptionValue | dict[str, OptionValue | dict[str, OptionValue]]]
 
 QUERY_VERBS = ("step", "reset", "pause", "get", "set", "target", "step_agents")
 BRIDGE_VERBS = (*QUERY_VERBS, "info", "agents")
@@ -125,7 +136,7 @@ class ResetRequest(Message):
     ``options`` are the sim's reset options (for the C172, per-episode task overrides)."""
 
     seeds: list[Seed | None] | None = None
-    options: dict[str, Any] | None = None
+    options: Options | None = None
     instances: list[Index] | None = None
 
 
@@ -153,7 +164,7 @@ class GetRequest(Message):
 
 
 class GetReply(Message):
-    values: list[dict[str, Any]]
+    values: list[Telemetry]
 
 
 class SetPoseRequest(Message):
@@ -174,7 +185,7 @@ class SetPoseRequest(Message):
 
 
 class SetPoseReply(Message):
-    values: list[dict[str, Any]]
+    values: list[Telemetry]
 
 
 Heading = Annotated[float, Meta(ge=0.0, le=360.0)]
@@ -243,12 +254,12 @@ class State(Message):
     it."""
 
     bridge: str
-    instance: int
-    episode: int
-    step: int
+    instance: Index
+    episode: Count
+    step: Count
     paused: bool
-    stamp_ns: int
-    telemetry: dict[str, Any]
+    stamp_ns: Count
+    telemetry: Telemetry
 
 
 class States(Message):
@@ -260,7 +271,7 @@ class States(Message):
     far more than its bytes do."""
 
     bridge: str
-    stamp_ns: int
+    stamp_ns: Count
     states: list[State]
 
 
@@ -275,10 +286,10 @@ class Event(Message):
     """
 
     bridge: str
-    instance: int
-    episode: int
-    step: int
-    stamp_ns: int
+    instance: Index
+    episode: Count
+    step: Count
+    stamp_ns: Count
     kind: EventKind
     detail: str = ""
 
@@ -288,11 +299,11 @@ class Diagnostics(Message):
     time spent serving queries: its growth against the wall clock is the bridge's load."""
 
     bridge: str
-    served_queries: int
-    rejected_queries: int
-    accepted_ctrl: int
-    dropped_ctrl: int
-    busy_s: float
+    served_queries: Count
+    rejected_queries: Count
+    accepted_ctrl: Count
+    dropped_ctrl: Count
+    busy_s: Finite
     last_error: str
 
 
@@ -311,14 +322,14 @@ class AgentStatus(Message):
     mode: Literal["autopilot", "paused", "stopped"]
     sim: str
     bridge: str
-    instance: int
-    episode: int
-    step: int
-    stamp_ns: int
-    target_heading_deg: float
-    target_altitude_ft: float
-    altitude_error_ft: float
-    heading_error_deg: float
+    instance: Index
+    episode: Count
+    step: Count
+    stamp_ns: Count
+    target_heading_deg: Finite
+    target_altitude_ft: Finite
+    altitude_error_ft: Finite
+    heading_error_deg: Finite
     in_band: bool
 
 
@@ -328,15 +339,15 @@ class TrainingMetrics(Message):
 
     agent: str
     algo: str
-    update: int
-    global_step: int
-    stamp_ns: int
-    steps_per_s: float
-    episodes: int
-    mean_return: float | None
-    mean_length: float | None
-    in_band_pct: float | None
-    losses: dict[str, float]
+    update: Count
+    global_step: Count
+    stamp_ns: Count
+    steps_per_s: Finite
+    episodes: Count
+    mean_return: Finite | None
+    mean_length: Finite | None
+    in_band_pct: Finite | None
+    losses: dict[str, Finite | None]  # a diverged loss (NaN) is encoded as null
 
 
 ERROR_CODES = {
@@ -415,6 +426,16 @@ def encode(message: Message) -> bytes:
     return _encoder.encode(message)
 
 
+def payload_bytes(payload: Any) -> bytes | None:
+    """The bytes of a received Zenoh payload (``ZBytes``, or ``None``), refused as
+    ``too_large`` before they are copied out of Zenoh's buffers."""
+    if payload is None:
+        return None
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError("too_large", f"{len(payload)} bytes, at most {MAX_PAYLOAD_BYTES}")
+    return payload.to_bytes()
+
+
 def decode(payload: bytes | bytearray | memoryview | None, message_type: type[M]) -> M:
     """Parse and validate ``payload`` as ``message_type``; raise :class:`ProtocolError`."""
     data = b"{}" if payload is None or len(payload) == 0 else payload
@@ -429,6 +450,8 @@ def decode(payload: bytes | bytearray | memoryview | None, message_type: type[M]
         raise ProtocolError("invalid", f"{message_type.__name__}: {exc}") from None
     except msgspec.DecodeError as exc:
         raise ProtocolError("malformed", str(exc)) from None
+    except RecursionError:  # an untyped field (``Any``) nested thousands deep
+        raise ProtocolError("malformed", "nested too deeply") from None
 
 
 def json_schema(message_type: type[Message]) -> dict[str, Any]:

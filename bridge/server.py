@@ -29,8 +29,10 @@ from __future__ import annotations
 
 import logging
 import queue
+import re
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -52,6 +54,7 @@ from bridge.protocol import (
     GetReply,
     GetRequest,
     Keys,
+    Message,
     PauseReply,
     PauseRequest,
     ProtocolError,
@@ -68,10 +71,12 @@ from bridge.protocol import (
     StepRequest,
     decode,
     encode,
+    payload_bytes,
 )
 from bridge.sims import SimSpec
 
 log = logging.getLogger(__name__)
+_INSTANCE = re.compile(r"[0-9]{1,5}")
 _JSON = zenoh.Encoding.APPLICATION_JSON
 
 
@@ -147,6 +152,17 @@ class Bridge:
         self._threads: list[threading.Thread] = []
         self._counts = {"served": 0, "rejected": 0, "ctrl_ok": 0, "ctrl_dropped": 0}
         self._last_error = ""
+        self._crashed = ""  # why a thread of the bridge stopped, if one did
+        # Each query verb of protocol.REQUESTS -> the method that answers it.
+        self._handlers: dict[str, Callable[[Any, list[int]], Message]] = {
+            "step": self._step,
+            "reset": self._reset,
+            "pause": self._pause,
+            "get": self._get,
+            "set": self._set,
+            "target": self._target,
+            "step_agents": self._step_agents,
+        }
         self._busy_s = 0.0
         self._listened = False  # whether the state key has a subscriber
         # What the query being served publishes, put after its reply: the events that come
@@ -205,9 +221,26 @@ class Bridge:
             env.close()
 
     def _spawn(self, target: Any, name: str) -> None:
-        thread = threading.Thread(target=target, name=f"bridge-{name}", daemon=True)
+        def run() -> None:
+            try:
+                target()
+            except Exception as exc:  # a bug or a lost session: problem() reports it
+                log.exception("the bridge's %s thread stopped", name)
+                self._crashed = f"its {name} thread stopped: {type(exc).__name__}: {exc}"
+
+        thread = threading.Thread(target=run, name=f"bridge-{name}", daemon=True)
         thread.start()
         self._threads.append(thread)
+
+    def problem(self) -> str | None:
+        """Why this bridge no longer serves, or ``None`` while it does: one of its threads
+        (queries, diagnostics, the real-time loop) has stopped before :meth:`close`."""
+        if self._stop.is_set():
+            return None
+        if self._crashed:
+            return self._crashed
+        stopped = [t.name for t in self._threads if not t.is_alive()]
+        return f"its threads {', '.join(stopped)} stopped" if stopped else None
 
     # -- queries --------------------------------------------------------------------------------
 
@@ -215,7 +248,7 @@ class Bridge:
         while (query := self._inbox.get()) is not None:
             started = time.perf_counter()
             try:
-                payload = query.payload.to_bytes() if query.payload is not None else None
+                payload = payload_bytes(query.payload)
                 reply = self._answer(str(query.key_expr), payload)
                 query.reply(query.key_expr, encode(reply), encoding=_JSON)
                 self._counts["served"] += 1
@@ -251,17 +284,22 @@ class Bridge:
             return self.info() if parts[0] == "info" else self.agents_info()
         if len(parts) == 1 and parts[0] in REQUESTS:
             verb, single = parts[0], None
-        elif len(parts) == 2 and parts[0].isdigit() and parts[1] in REQUESTS:
-            verb, single = parts[1], int(parts[0])
-            if single >= self.count:
-                raise ProtocolError(
-                    "unknown_key", f"instance {single}; this bridge has {self.count}"
-                )
+        elif len(parts) == 2 and parts[1] in REQUESTS:
+            verb, single = parts[1], self._instance(parts[0])
         else:
             raise ProtocolError("unknown_key", f"no query {key!r} on bridge {self.keys.bridge}")
         request = decode(payload, REQUESTS[verb])
         targets = self._targets(request.instances, single)
-        return getattr(self, f"_{verb}")(request, targets)
+        return self._handlers[verb](request, targets)
+
+    def _instance(self, chunk: str) -> int:
+        """The instance a key chunk names: ASCII digits only (``str.isdigit`` takes ``²``),
+        at most five of them, one of this bridge's instances."""
+        if not _INSTANCE.fullmatch(chunk) or int(chunk) >= self.count:
+            raise ProtocolError(
+                "unknown_key", f"no instance {chunk[:20]!r}; this bridge has {self.count}"
+            )
+        return int(chunk)
 
     def _spaces(self, index: int) -> tuple[gym.Space, gym.Space]:
         """Agent ``index``'s observation and action spaces (a single-agent sim's own)."""
@@ -539,16 +577,14 @@ class Bridge:
     def _on_ctrl(self, sample: zenoh.Sample) -> None:
         """Store the latest valid control for its instance; drop and count anything else."""
         try:
-            index = str(sample.key_expr).split("/")[-2]
-            if not index.isdigit() or int(index) >= self.count:
-                raise ProtocolError("unknown_key", f"no instance {index!r}")
-            control = decode(sample.payload.to_bytes(), Control)
+            index = self._instance(str(sample.key_expr).split("/")[-2])
+            control = decode(payload_bytes(sample.payload), Control)
             self._check_action(control.action)
-        except ProtocolError as exc:
+        except Exception as exc:  # bad input, or a bug: a callback must never raise
             self._counts["ctrl_dropped"] += 1
             self._last_error = f"ctrl {sample.key_expr}: {exc}"
             return
-        self._controls[int(index)] = control.action
+        self._controls[index] = control.action
         self._counts["ctrl_ok"] += 1
 
     def _run_realtime(self) -> None:

@@ -1,4 +1,4 @@
-"""``skybridge xpc``: the X-Plane Connect UDP protocol over the bus, for existing XPC clients.
+"""The X-Plane Connect UDP protocol over the bus, for existing XPC clients (``skybridge xpc``).
 
 The adapter listens on UDP ``--port`` (49009, the plugin's) and speaks the plugin's binary
 messages (v1.3 layouts: a 4-byte header, one ignored byte, little-endian fields) for the
@@ -36,7 +36,6 @@ aileron, elevator, rudder, throttle (-1..1, see ``sim/c172.py``).
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import logging
 import math
@@ -47,11 +46,8 @@ from collections.abc import Callable
 from typing import Any
 
 import zenoh
-from rich.console import Console
 
-from bridge.cli import add_bus_arguments, open_bus_session, stop_on_signals
-from bridge.client import BridgeError, BridgeLost, BridgeRejected, Bus
-from bridge.health import add_service_name_argument
+from bridge.bus import BridgeError, BridgeLost, BridgeRejected, Bus
 from bridge.protocol import (
     DEFAULT_PREFIX,
     Control,
@@ -62,13 +58,13 @@ from bridge.protocol import (
     PauseReply,
     PauseRequest,
     ProtocolError,
-    ServiceKeys,
     SetPoseReply,
     SetPoseRequest,
     decode,
     encode,
+    payload_bytes,
 )
-from sim.fdm import M_PER_FT, MPS_PER_KT
+from sim.units import M_PER_FT, MPS_PER_KT
 
 log = logging.getLogger(__name__)
 DEFAULT_PORT = 49009
@@ -140,6 +136,7 @@ NEUTRAL = (0.0, 0.0, 0.0, 0.5)  # the bridge's neutral action in XPC units: half
 _POSE_FIELDS = ("latitude_deg", "longitude_deg", "altitude_ft", "pitch_deg", "roll_deg")
 _GETP_FIELDS = (*_POSE_FIELDS, "heading_true_deg")
 _POSI = {34: struct.Struct("<4sxBfffffff"), 46: struct.Struct("<4sxBdddffff")}
+GETP_SIZES = tuple(sorted(_POSI))  # the GETP reply layouts a server can answer with
 _CTRL = struct.Struct("<4sxffffbfBf")  # the 31-byte form; 26 and 27 bytes are its prefixes
 _CTRL_VALUES = struct.Struct("<ffffbf")
 
@@ -212,6 +209,7 @@ class XpcServer:
             "unsupported": 0,
             "ignored_drefs": 0,
             "errors": 0,
+            "bad_events": 0,  # bus events that did not decode: dropped
         }
         self.last_text = ""
         self.stop = threading.Event()
@@ -230,10 +228,13 @@ class XpcServer:
         self.bus.close()
 
     def _on_event(self, sample: zenoh.Sample) -> None:
-        with contextlib.suppress(ProtocolError):
-            event = decode(sample.payload.to_bytes(), Event)
-            if event.kind in ("pause", "resume") and event.instance < self.count:
-                self.paused[event.instance] = event.kind == "pause"
+        try:
+            event = decode(payload_bytes(sample.payload), Event)
+        except ProtocolError:
+            self.counts["bad_events"] += 1
+            return
+        if event.kind in ("pause", "resume") and event.instance < self.count:
+            self.paused[event.instance] = event.kind == "pause"
 
     # -- the loop -------------------------------------------------------------------------------
 
@@ -354,17 +355,19 @@ class XpcServer:
             raise Malformed("POSI is 34 or 46 bytes")
         _, ac, lat, lon, alt_m, pitch, roll, heading, _gear = layout.unpack(data)
         _finite(lat, lon, alt_m, pitch, roll, heading)
+        # The sentinel is tested on the values as sent, before any conversion: -998 % 360
+        # would be a heading of 82 deg.
         pose = {
-            name: value
-            for name, value in (
-                ("latitude_deg", lat),
-                ("longitude_deg", lon),
-                ("altitude_ft", alt_m / M_PER_FT),
-                ("pitch_deg", pitch),
-                ("roll_deg", roll),
-                ("heading_deg", heading % 360.0),
+            name: convert(value)
+            for name, value, convert in (
+                ("latitude_deg", lat, float),
+                ("longitude_deg", lon, float),
+                ("altitude_ft", alt_m, lambda metres: metres / M_PER_FT),
+                ("pitch_deg", pitch, float),
+                ("roll_deg", roll, float),
+                ("heading_deg", heading, lambda degrees: degrees % 360.0),
             )
-            if _given(value if name != "altitude_ft" else alt_m)
+            if _given(value)
         }
         if pose:
             self._query(ac, "set", SetPoseRequest(**pose), SetPoseReply)
@@ -469,66 +472,3 @@ _KNOWN_UNSUPPORTED = frozenset(
     | {"CHAR", "MENU", "SOUN", "FAIL", "RECO", "PAPT", "VEHN", "VEH1", "VEHA", "GSET"}
     | {"OBJN", "OBJL", "ISET", "BOAT"}
 )
-
-
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        "xpc",
-        help="serve the X-Plane Connect UDP protocol (port 49009) over the bus",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="UDP port (default 49009)")
-    parser.add_argument(
-        "--host",
-        default="127.0.0.1",
-        help="address to listen on (default 127.0.0.1; 0.0.0.0 serves other hosts)",
-    )
-    parser.add_argument(
-        "--bridge", default=None, help="bridge whose instances are aircraft 0.. (default: first)"
-    )
-    parser.add_argument(
-        "--getp-size",
-        type=int,
-        choices=sorted(_POSI),
-        default=34,
-        help="GETP reply: 34 bytes (floats, every client reads it; default) or 46 (doubles, "
-        "the plugin since v1.3-rc6)",
-    )
-    parser.add_argument("--sim", default="c172", help="sim of the bridge")
-    add_service_name_argument(parser, "xpc")
-    add_bus_arguments(parser)
-    parser.set_defaults(handler=run)
-
-
-def run(args: argparse.Namespace) -> int:
-    console = Console(stderr=True)
-    if not 0 <= args.port <= 65535:
-        console.print(f"[red]error:[/red] --port must be 0..65535, got {args.port}")
-        return 2
-    try:
-        service = ServiceKeys("xpc", args.name, args.prefix)
-        session = open_bus_session(args)
-    except ValueError as exc:
-        console.print(f"[red]error:[/red] {exc}")
-        return 2
-    with contextlib.ExitStack() as stack:
-        stack.callback(session.close)
-        try:
-            server = XpcServer(
-                session, args.bridge, args.host, args.port, args.getp_size, args.sim, args.prefix
-            )
-        except (LookupError, ValueError, RuntimeError) as exc:
-            console.print(f"[red]error:[/red] {exc}")
-            return 2
-        stack.callback(server.close)
-        stack.callback(session.liveliness().declare_token(service.token).undeclare)
-        stack.callback(stop_on_signals(server.stop))
-        host, port = server.address
-        console.print(
-            f"xpc: bridge {server.info.bridge} ({server.count} aircraft) on udp {host}:{port}"
-        )
-        server.serve()
-        counts = ", ".join(f"{v} {k}" for k, v in server.counts.items())
-        console.print(f"xpc: {counts}")
-    return 0

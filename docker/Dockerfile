@@ -34,6 +34,7 @@ COPY sim ./sim
 COPY bridge ./bridge
 COPY agent ./agent
 COPY recordings ./recordings
+COPY skybridge ./skybridge
 RUN pip install --no-deps . \
     && groupadd --gid "${GID}" skybridge \
     && useradd --uid "${UID}" --gid "${GID}" --create-home --shell /usr/sbin/nologin skybridge

@@ -83,12 +83,12 @@ services:
       - --name
       - c172
       - --zenoh-config
-      - /etc/skybridge/zenoh/bridge.json5
+      - /etc/skybridge/zenoh/bridge-c172.json5
       - --connect
       - tcp/router:7447
     secrets:
-      - source: zenoh-bridge
-        target: /etc/skybridge/zenoh/bridge.json5
+      - source: zenoh-bridge-c172
+        target: /etc/skybridge/zenoh/bridge-c172.json5
     depends_on: *after-router
     healthcheck:
       <<: *health-timing
@@ -101,7 +101,7 @@ services:
         - --timeout
         - "5"
         - --zenoh-config
-        - /etc/skybridge/zenoh/bridge.json5
+        - /etc/skybridge/zenoh/bridge-c172.json5
         - --connect
         - tcp/router:7447
 
@@ -117,12 +117,12 @@ services:
       - --name
       - drone
       - --zenoh-config
-      - /etc/skybridge/zenoh/bridge.json5
+      - /etc/skybridge/zenoh/bridge-drone.json5
       - --connect
       - tcp/router:7447
     secrets:
-      - source: zenoh-bridge
-        target: /etc/skybridge/zenoh/bridge.json5
+      - source: zenoh-bridge-drone
+        target: /etc/skybridge/zenoh/bridge-drone.json5
     depends_on: *after-router
     healthcheck:
       <<: *health-timing
@@ -135,7 +135,7 @@ services:
         - --timeout
         - "5"
         - --zenoh-config
-        - /etc/skybridge/zenoh/bridge.json5
+        - /etc/skybridge/zenoh/bridge-drone.json5
         - --connect
         - tcp/router:7447
 
@@ -151,12 +151,12 @@ services:
       - --name
       - swarm
       - --zenoh-config
-      - /etc/skybridge/zenoh/bridge.json5
+      - /etc/skybridge/zenoh/bridge-swarm.json5
       - --connect
       - tcp/router:7447
     secrets:
-      - source: zenoh-bridge
-        target: /etc/skybridge/zenoh/bridge.json5
+      - source: zenoh-bridge-swarm
+        target: /etc/skybridge/zenoh/bridge-swarm.json5
     depends_on: *after-router
     healthcheck:
       <<: *health-timing
@@ -169,7 +169,7 @@ services:
         - --timeout
         - "5"
         - --zenoh-config
-        - /etc/skybridge/zenoh/bridge.json5
+        - /etc/skybridge/zenoh/bridge-swarm.json5
         - --connect
         - tcp/router:7447
 
@@ -345,8 +345,12 @@ services:
 
 # Each client container gets only its own identity's config (with its password).
 secrets:
-  zenoh-bridge:
-    file: ${SKYBRIDGE_ZENOH_DIR:-./zenoh}/bridge.json5
+  zenoh-bridge-c172:
+    file: ${SKYBRIDGE_ZENOH_DIR:-./zenoh}/bridge-c172.json5
+  zenoh-bridge-drone:
+    file: ${SKYBRIDGE_ZENOH_DIR:-./zenoh}/bridge-drone.json5
+  zenoh-bridge-swarm:
+    file: ${SKYBRIDGE_ZENOH_DIR:-./zenoh}/bridge-swarm.json5
   zenoh-agent:
     file: ${SKYBRIDGE_ZENOH_DIR:-./zenoh}/agent.json5
   zenoh-recorder:

@@ -22,9 +22,9 @@ from typing import Annotated, Any
 import msgspec
 from msgspec import Meta, Struct
 
-from bridge.protocol import Event, State, States
+from bridge.protocol import Event, Message, State, States
+from sim.units import M_PER_FT
 
-FT_TO_M = 0.3048
 EARTH_RADIUS_M = 6_371_008.8
 MAP_FRAME = "map"
 LOG_TOPIC = "foxglove/log"
@@ -282,6 +282,15 @@ class Deriver:
         craft.last_fix_s, craft.last_fix_ns = clock, now
         return True
 
+    def derive(self, key: str, message: Message) -> list[Derived]:
+        """What a bus message on ``key`` derives: a ``States``' aircraft, an ``Event``'s log
+        line; nothing for the other messages."""
+        if isinstance(message, States):
+            return self.states(key, message)
+        if isinstance(message, Event):
+            return self.event(key, message)
+        return []
+
     def states(self, key: str, message: States) -> list[Derived]:
         """What the ``States`` message on ``key`` derives, aircraft by aircraft."""
         return [d for state in message.states for d in self.state(key, state)]
@@ -306,7 +315,7 @@ class Deriver:
             return out
         try:
             lat, lon = float(t["latitude_deg"]), float(t["longitude_deg"])
-            alt_m = float(t["altitude_ft"]) * FT_TO_M
+            alt_m = float(t["altitude_ft"]) * M_PER_FT
             heading = float(t["heading_true_deg"])
             pitch, roll = float(t["pitch_deg"]), float(t["roll_deg"])
         except (KeyError, TypeError, ValueError):
@@ -314,7 +323,7 @@ class Deriver:
         if self.origin is None:
             self.origin = (lat, lon)
         stamp = Time.from_ns(now)
-        fps = FT_TO_M
+        fps = M_PER_FT
         velocity = Vector3(
             x=float(t.get("velocity_east_fps", 0.0)) * fps,
             y=float(t.get("velocity_north_fps", 0.0)) * fps,

@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import dataclasses
 import struct
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from bridge.protocol import Event, ProtocolError, decode
@@ -151,85 +152,117 @@ def _episodes(messages: Any, start_ns: int) -> list[Episode]:
 class RecoverReport:
     source: str
     output: str
-    finished: bool  # the source already had its footer: nothing was lost
+    finished: bool  # the source had its footer and every chunk's CRC held: nothing was lost
     messages: int  # messages written to the output
     channels: int
     bytes_total: int
-    bytes_lost: int  # after the last complete record
+    bytes_lost: int  # the damaged chunks' bytes, and what follows the last complete record
     lost_span_ns: tuple[int, int] | None  # log-time span of the cut chunk, when readable
     reason: str  # why reading stopped, "" at a clean end
     last_log_time_ns: int | None  # the newest message recovered
+    damaged_chunks: list[tuple[int, int]] = field(default_factory=list)  # their log-time spans
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
 def recover(source: str | Path, output: str | Path) -> RecoverReport:
-    """Write every complete record of ``source`` (finished or not) into a finished ``output``."""
+    """Write every complete record of ``source`` (finished or not) into a finished ``output``.
+
+    Each chunk is checked against its own CRC and decompressed on its own: a damaged chunk (a
+    flipped byte, a bad block on disk) is skipped and reported, and the chunks after it are
+    kept. Reading stops where the file stops making sense (a cut record, a broken length).
+    The schemas and channels come from a first pass over everything readable (a finished
+    file's summary repeats them), so the messages of a good chunk whose channel was defined in
+    a damaged one are kept too.
+    """
     source, output = check_file(source, finished=False), Path(output)
     if output.resolve() == source.resolve():
         raise RecordingError(f"{output}: the recovered file must not overwrite its source")
     total = source.stat().st_size
-    schemas: dict[int, int] = {}
-    channels: dict[int, int] = {}
-    messages, last_time, kept, reason, finished = 0, None, 0, "", False
+    found = _Salvage(source)
+    definitions = [r for r in found.records() if isinstance(r, (Header, Schema, Channel))]
+    header = next((r for r in definitions if isinstance(r, Header)), None)
+    if header is None:
+        raise RecordingError(f"{source}: nothing to recover (no complete MCAP header)")
+    known_schemas = {r.id: r for r in reversed(definitions) if isinstance(r, Schema)}
+    known_channels = {r.id: r for r in reversed(definitions) if isinstance(r, Channel)}
     output.parent.mkdir(parents=True, exist_ok=True)
-    with source.open("rb") as f, output.open("wb") as out:
-        writer: Writer | None = None
-        records = StreamReader(f, validate_crcs=True).records
-        try:
-            for record in records:
-                if isinstance(record, Header):
-                    writer = Writer(out, compression=CompressionType.ZSTD)
-                    writer.start(record.profile, f"{record.library} (recovered by skybridge)")
-                elif writer is None:
-                    raise RecordingError(f"{source}: the file has no MCAP header")
-                elif isinstance(record, Schema) and record.id not in schemas:
-                    schemas[record.id] = writer.register_schema(
-                        record.name, record.encoding, record.data
-                    )
-                elif isinstance(record, Channel) and record.id not in channels:
-                    channels[record.id] = _register_channel(writer, record, schemas)
-                elif isinstance(record, Message) and record.channel_id in channels:
-                    writer.add_message(
-                        channels[record.channel_id],
-                        record.log_time,
-                        record.data,
-                        record.publish_time,
-                        record.sequence,
-                    )
-                    messages += 1
-                    last_time = max(last_time or 0, record.log_time)
-                elif isinstance(record, Metadata):
-                    writer.add_metadata(record.name, record.metadata)
-                elif isinstance(record, Attachment):
-                    writer.add_attachment(
-                        record.create_time,
-                        record.log_time,
-                        record.name,
-                        record.media_type,
-                        record.data,
-                    )
-                kept = f.tell()
-            finished = True
-        except READ_ERRORS as exc:
-            reason = f"{type(exc).__name__}: {exc}".rstrip(": ")
-        if writer is None:
-            raise RecordingError(f"{source}: nothing to recover (no complete MCAP header)")
+    messages, last_time = 0, None
+    channels: dict[int, int] = {}
+    salvage = _Salvage(source)
+    with output.open("wb") as out:
+        writer = Writer(out, compression=CompressionType.ZSTD)
+        writer.start(header.profile, f"{header.library} (recovered by skybridge)")
+        schemas = {
+            old: writer.register_schema(r.name, r.encoding, r.data)
+            for old, r in sorted(known_schemas.items())
+        }
+        for old, channel in sorted(known_channels.items()):
+            channels[old] = _register_channel(writer, channel, schemas)
+        for record in salvage.records():
+            if isinstance(record, Message) and record.channel_id in channels:
+                writer.add_message(
+                    channels[record.channel_id],
+                    record.log_time,
+                    record.data,
+                    record.publish_time,
+                    record.sequence,
+                )
+                messages += 1
+                last_time = max(last_time or 0, record.log_time)
+            elif isinstance(record, Metadata):
+                writer.add_metadata(record.name, record.metadata)
+            elif isinstance(record, Attachment):
+                writer.add_attachment(
+                    record.create_time, record.log_time, record.name, record.media_type, record.data
+                )
         writer.finish()
-    lost = 0 if finished else total - kept
+    cut = 0 if salvage.reason == "" else total - salvage.kept
     return RecoverReport(
         source=str(source),
         output=str(output),
-        finished=finished,
+        finished=salvage.reason == "" and not salvage.damaged and salvage.footer,
         messages=messages,
         channels=len(channels),
         bytes_total=total,
-        bytes_lost=lost,
-        lost_span_ns=None if finished else _cut_chunk_span(source, kept),
-        reason=reason,
+        bytes_lost=cut + sum(size for size, _ in salvage.damaged),
+        lost_span_ns=None if salvage.reason == "" else _cut_chunk_span(source, salvage.kept),
+        reason=salvage.reason,
         last_log_time_ns=last_time,
+        damaged_chunks=[span for _, span in salvage.damaged],
     )
+
+
+class _Salvage:
+    """One pass over a possibly damaged file's records, chunks opened one by one."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.kept = 0  # the offset after the last complete top-level record
+        self.reason = ""  # why reading stopped before the end, "" if it did not
+        self.footer = False
+        self.damaged: list[tuple[int, tuple[int, int]]] = []  # (bytes, log-time span)
+
+    def records(self) -> Iterator[Any]:
+        with self.path.open("rb") as f:
+            try:
+                for record in StreamReader(f, emit_chunks=True).records:
+                    if isinstance(record, Chunk):
+                        start = self.kept
+                        try:
+                            inner = breakup_chunk(record, validate_crc=True)
+                        except READ_ERRORS:
+                            span = (record.message_start_time, record.message_end_time)
+                            self.damaged.append((f.tell() - start, span))
+                            inner = []
+                        yield from inner
+                    else:
+                        self.footer = self.footer or isinstance(record, Footer)
+                        yield record
+                    self.kept = f.tell()
+            except READ_ERRORS as exc:
+                self.reason = f"{type(exc).__name__}: {exc}".rstrip(": ")
 
 
 def _register_channel(writer: Writer, channel: Channel, schemas: dict[int, int]) -> int:

@@ -12,7 +12,7 @@ its own session (a Ctrl-C on the terminal reaches the command alone, which then 
 order) and stops by itself if the command dies (``--stop-with-parent``), so a killed command
 leaves a finished file, not a recorder running on.
 
-    from bridge.cli import bus_argv
+    from bridge.options import bus_argv
     from recordings.process import add_record_argument, recording_process
 
     add_record_argument(parser)  # adds --record PATH
@@ -65,7 +65,7 @@ class RecordingSummary:
 class RecorderProcess:
     """``skybridge record -o PATH`` in a child process on ``session``'s bus (see the module
     docstring). ``bus`` holds the command-line options that put a command on that bus, as
-    :func:`bridge.cli.bus_argv` gives them; ``prefix`` is the key prefix recorded."""
+    :func:`bridge.options.bus_argv` gives them; ``prefix`` is the key prefix recorded."""
 
     def __init__(
         self,
@@ -78,7 +78,7 @@ class RecorderProcess:
         self.path = Path(path)
         self.name = f"record-{uuid.uuid4().hex[:8]}"
         self._outcome: RecordingSummary | RecordingFailed | None = None
-        command = [sys.executable, "-m", "sim.cli", "record", "-o", str(self.path)]
+        command = [sys.executable, "-m", "skybridge", "record", "-o", str(self.path)]
         command += ["--name", self.name, "--prefix", prefix, "--stop-with-parent", *bus]
         # Its output goes to files, not pipes: a recorder whose command died must still be able
         # to write its last lines, and finish its file.

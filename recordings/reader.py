@@ -13,6 +13,7 @@ import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import CRCValidationError
 
 from recordings.channels import BUS, SOURCE
 
@@ -46,8 +47,15 @@ def check_file(path: str | Path, finished: bool = True) -> Path:
 
 
 # What a damaged file raises while it is read: MCAP's own errors, a record cut short, a chunk
-# that does not decompress.
-READ_ERRORS = (McapError, struct.error, EOFError, zstandard.ZstdError, UnicodeDecodeError)
+# that does not decompress or whose CRC does not hold (a flipped byte).
+READ_ERRORS = (
+    McapError,
+    CRCValidationError,
+    struct.error,
+    EOFError,
+    zstandard.ZstdError,
+    UnicodeDecodeError,
+)
 
 
 @contextlib.contextmanager
@@ -59,7 +67,8 @@ def open_recording(path: str | Path) -> Iterator[SeekingReader]:
             yield SeekingReader(f, validate_crcs=True)
         except READ_ERRORS as exc:
             raise RecordingError(
-                f"{path}: corrupt MCAP file ({type(exc).__name__}: {exc})"
+                f"{path}: corrupt MCAP file ({type(exc).__name__}: {exc}); salvage the intact "
+                f"chunks with: skybridge inspect --recover {path}"
             ) from None
 
 

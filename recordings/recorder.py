@@ -39,6 +39,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import logging
 import os
 import queue
 import re
@@ -57,9 +58,7 @@ from mcap.writer import CompressionType, Writer
 from bridge.protocol import (
     DEFAULT_PREFIX,
     PROTOCOL_VERSION,
-    Event,
     ProtocolError,
-    States,
     check_prefix,
     decode,
 )
@@ -76,6 +75,7 @@ from recordings.channels import (
     schema_name,
 )
 
+log = logging.getLogger(__name__)
 LIBRARY = f"skybridge-recorder/{PROTOCOL_VERSION} mcap-python/{mcap.__version__}"
 METADATA_NAME = "skybridge.recording"
 _STOP = object()
@@ -87,6 +87,9 @@ _LINGER_MAX_S = 1.0
 # How long the writer lets a burst of samples gather (see Recorder._run): 20 ms took 13 % less
 # CPU a message than 5 ms at 2,500 States a second, and is far inside the flush interval.
 _POLL_S = 0.02
+# A writer that has written nothing for this long while samples wait has stalled: the record
+# command then withdraws its liveliness token and exits (a slow disk flushes far faster).
+STALL_S = 10.0
 _SEQUENCE_MASK = 0xFFFFFFFF
 
 
@@ -227,7 +230,8 @@ class Recorder:
         self._dropped = 0
         self._drop_lock = threading.Lock()
         self._failed = False
-        self._last_sample = time.monotonic()
+        self._last_sample = self._progress = time.monotonic()  # last sample in, last written
+        self._refused_keys: set[str] = set()
         self._closed = False  # the writer has finished: later samples count as dropped
         self.error = ""
 
@@ -371,6 +375,9 @@ class Recorder:
         self._failed = True
 
     def _write(self, key: str, payload: bytes, log_time: int) -> None:
+        """Record one sample as it came. What is wrong with the message (it fails its schema,
+        or cannot be derived from) is counted in ``invalid`` and logged once per key; only a
+        failure to write the file stops the recorder."""
         channel = self._channels.get(key)
         if channel is None:
             channel = self._channels[key] = self._bus_channel(key, payload)
@@ -378,24 +385,42 @@ class Recorder:
         if channel.type is not None:
             try:
                 message = decode(payload, channel.type)
-            except ProtocolError:
-                self._invalid += 1
+            except ProtocolError as exc:
+                self._refuse(key, exc)
         publish_time = getattr(message, "stamp_ns", log_time)
         self._add(channel, log_time, payload, publish_time)
         self._written += 1
+        self._progress = time.monotonic()
         if message is not None and self.config.foxglove:
-            self._derive(key, message, log_time)
+            try:
+                derived = self._deriver.derive(key, message)
+            except Exception as exc:  # a valid message the deriver cannot place: keep going
+                self._refuse(key, exc)
+                return
+            for item in derived:
+                self._add(self._derived_channel(item), log_time, item.data, item.publish_time)
+                self._derived += 1
 
-    def _derive(self, key: str, message: Any, log_time: int) -> None:
-        if isinstance(message, States):
-            derived = self._deriver.states(key, message)
-        elif isinstance(message, Event):
-            derived = self._deriver.event(key, message)
-        else:
-            return
-        for item in derived:
-            self._add(self._derived_channel(item), log_time, item.data, item.publish_time)
-            self._derived += 1
+    def _refuse(self, key: str, exc: Exception) -> None:
+        self._invalid += 1
+        if key not in self._refused_keys:
+            self._refused_keys.add(key)
+            log.warning("recording %s as it came, without its schema: %s", key, exc)
+
+    def problem(self) -> str | None:
+        """Why this recorder no longer records, or ``None`` while it does: the writer failed
+        (the file cannot be written), or it has written nothing for :data:`STALL_S` while
+        samples wait."""
+        if self._failed:
+            return f"the writer failed: {self.error}"
+        waiting = self._queue.qsize()
+        stalled_s = time.monotonic() - self._progress
+        if waiting and stalled_s >= STALL_S:
+            return (
+                f"the writer is stalled: {waiting} samples waiting, none written for "
+                f"{stalled_s:.0f} s"
+            )
+        return None
 
     def _add(self, channel: _Channel, log_time: int, data: bytes, publish_time: int) -> None:
         file = self._file
@@ -429,7 +454,7 @@ class Recorder:
             try:
                 msgspec.json.decode(payload)
                 encoding = MESSAGE_ENCODING
-            except msgspec.DecodeError:
+            except (msgspec.DecodeError, RecursionError):
                 encoding = "application/octet-stream"
             metadata["schema"] = "unknown"
             return _Channel(key, encoding, "", metadata)

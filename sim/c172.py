@@ -52,7 +52,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from sim.fdm import FPS_PER_KT, FlightDynamics, InitialState
+from sim.fdm import FlightDynamics, InitialState
 from sim.tasks import (
     C172Task,
     Target,
@@ -62,6 +62,7 @@ from sim.tasks import (
     reward,
     wrap_degrees,
 )
+from sim.units import FPS_PER_KT
 
 OBSERVATION_FIELDS: tuple[str, ...] = (
     "roll_rate",

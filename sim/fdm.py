@@ -23,13 +23,12 @@ from xml.etree import ElementTree
 
 import jsbsim
 
+from sim.units import FPS_PER_KT
+
 # WGS84 semi-axes in feet, as JSBSim's FGInertial uses them.
 _SEMI_MAJOR_FT = 20925646.32546
 _SEMI_MINOR_FT = 20855486.5951
 _ECCENTRICITY_SQ = 1.0 - (_SEMI_MINOR_FT / _SEMI_MAJOR_FT) ** 2
-FPS_PER_KT = 1.6878098571011957
-M_PER_FT = 0.3048
-MPS_PER_KT = FPS_PER_KT * M_PER_FT
 
 # Milspec turbulence (JSBSim turb-type 3): wind at 20 ft AGL and the probability-of-exceedance
 # index, after MIL-HDBK-1797 (light 15 kt / 1e-2, moderate 30 kt / 1e-3, severe 45 kt / 1e-5).

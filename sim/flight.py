@@ -1,13 +1,52 @@
-"""Fly one episode of the C172 with any policy, keep its log, and summarise it."""
+"""Fly C172 episodes with any policy, keep their logs, and their figures: the one definition
+of a flight's figures, which ``skybridge agent eval``, ``skybridge up`` and ``agent fly`` report.
+
+Per-episode figures (:func:`episode_figures`), from the log of every step (row ``k``: the state
+after action ``k``, the target then in force, the env's in-band flag and whether the target
+changed on that step). Rows whose state is not finite (the failing step of a
+``non_finite_state`` crash) are dropped first.
+
+* ``crashed``: the episode terminated (altitude floor, ground contact, loss of control or a
+  non-finite state) instead of reaching its time limit.
+* ``in_band_pct``: % of steps inside both bands at once, +-10 ft and +-15 deg (the env's
+  ``info["in_band"]``; a failing step is never in band).
+* ``heading_5deg_pct``: % of steps with ``|heading error| <= 5`` deg.
+* ``altitude_rms_ft``, ``heading_rms_deg``: root mean square of the observed altitude error and
+  (wrapped) heading error over all steps.
+* ``max_bank_deg``: the largest ``|roll|``.
+* ``smoothness``: mean over steps ``k >= 1`` and the 4 controls of ``|a_k - a_(k-1)|``, the
+  actions as applied (clipped to [-1, 1]); lower is smoother.
+* ``responses``: one per commanded target change (``info["target_changed"]``). In a task
+  without target steps (S1) the episode start is the one response instead, timed from t = 0.
+  A response's segment runs from its change to the next change or the episode's end.
+
+  - ``settle_s``: time from the change (the time of the first step that sees the new target,
+    or 0 for the episode start) to the first step from which the aircraft stays in band until
+    the segment ends; ``settled`` is false (and ``settle_s`` is ``None``) when the segment's
+    last step is out of band, so an episode that crashes never settles its last response.
+  - ``altitude_overshoot_ft``, ``heading_overshoot_deg``: the largest excursion past the new
+    target in the direction the aircraft had to go (the sign of the error on the segment's
+    first step), ``max(0, max(-sign(e_0) * e))`` over the segment, 0 if never past. The heading
+    error is unwrapped along the segment, so a turn through +-180 stays continuous; a turn the
+    long way round counts as no overshoot.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
+
+from sim.c172 import OBSERVATION_INDEX
+
+ALTITUDE = OBSERVATION_INDEX["altitude"]
+ROLL = OBSERVATION_INDEX["roll"]
+ALTITUDE_ERROR = OBSERVATION_INDEX["altitude_error"]
+HEADING_ERROR = OBSERVATION_INDEX["heading_error"]
+HEADING_TIGHT_DEG = 5.0
 
 
 class Policy(Protocol):
@@ -56,6 +95,38 @@ class FlightLog:
             self.terminated = bool(terminated)
 
 
+# -- flying ---------------------------------------------------------------------------------
+
+# Maps every env's latest observation to one action per env.
+BatchAct = Callable[[list[np.ndarray]], Sequence[np.ndarray]]
+
+
+def _fly(
+    envs: Sequence[gym.Env],
+    act: BatchAct,
+    seeds: Sequence[int],
+    agent_hz: float,
+    options: dict[str, Any] | None,
+    on_step: Callable[[int], Any] | None = None,
+) -> list[FlightLog]:
+    """One episode per env in lockstep, env ``i`` reset with ``seeds[i]``: ``act`` sees every
+    env's latest observation each step (an ended episode's stays, its action unused)."""
+    logs = [FlightLog(agent_hz=agent_hz) for _ in envs]
+    obs = [env.reset(seed=seed, options=options)[0] for env, seed in zip(envs, seeds, strict=True)]
+    flying = [True] * len(envs)
+    steps = 0
+    while any(flying):
+        actions = act(obs)
+        for i in (i for i, f in enumerate(flying) if f):
+            obs[i], step_reward, terminated, truncated, info = envs[i].step(actions[i])
+            logs[i].record(obs[i], actions[i], step_reward, terminated, truncated, info)
+            flying[i] = not (terminated or truncated)
+        steps += 1
+        if on_step is not None:
+            on_step(steps)
+    return logs
+
+
 def fly_episode(
     env: gym.Env,
     policy: Policy,
@@ -65,37 +136,149 @@ def fly_episode(
     on_step: Callable[[int], Any] | None = None,
 ) -> FlightLog:
     """Reset ``env`` (a C172 env, local or bridged) with ``seed`` and ``options`` and fly
-    ``policy`` until the episode ends. ``agent_hz`` is the env's step rate."""
+    ``policy`` until the episode ends. ``agent_hz`` is the env's step rate; ``on_step`` is
+    called with the number of steps flown after each."""
     if hasattr(policy, "reset"):
         policy.reset()
-    obs, _ = env.reset(seed=seed, options=options)
-    log = FlightLog(agent_hz=agent_hz)
-    while True:
-        action = policy.act(obs, deterministic=True)
-        obs, step_reward, terminated, truncated, info = env.step(action)
-        log.record(obs, action, step_reward, terminated, truncated, info)
-        if on_step is not None:
-            on_step(len(log.rewards))
-        if terminated or truncated:
-            return log
+    return _fly(
+        [env],
+        lambda obs: [policy.act(obs[0], deterministic=True)],
+        [seed],
+        agent_hz,
+        options,
+        on_step,
+    )[0]
+
+
+def fly_batch(
+    envs: Sequence[gym.Env],
+    policy: Policy,
+    seeds: Sequence[int],
+    agent_hz: float,
+    options: dict[str, Any] | None = None,
+) -> list[FlightLog]:
+    """Fly one episode per env (C172 envs, local or bridged, stepping at ``agent_hz``), env
+    ``i`` reset with ``seeds[i]`` and ``options``, in lockstep: one ``policy.act`` call per
+    step on the ``(N, 11)`` batch of every env's latest observation.
+
+    The batch keeps its shape to the end (an ended episode's row stays, its action unused): a
+    policy's numerics may depend on the batch size (e.g. torch's matrix kernels), never on how
+    many episodes are still flying.
+    """
+    if hasattr(policy, "reset"):
+        policy.reset()
+    return _fly(
+        envs,
+        lambda obs: np.array(policy.act(np.stack(obs), deterministic=True), dtype=np.float32),
+        seeds,
+        agent_hz,
+        options,
+    )
+
+
+# -- figures --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StepResponse:
+    """How one commanded target change (or, in S1, the episode start) was flown."""
+
+    start_s: float
+    settled: bool
+    settle_s: float | None
+    altitude_overshoot_ft: float
+    heading_overshoot_deg: float
+
+
+@dataclass(frozen=True)
+class EpisodeFigures:
+    """One episode's figures (see the module docstring for each definition)."""
+
+    seed: int
+    outcome: str
+    crashed: bool
+    steps: int
+    duration_s: float
+    in_band_pct: float
+    heading_5deg_pct: float
+    altitude_rms_ft: float
+    heading_rms_deg: float
+    max_bank_deg: float
+    smoothness: float
+    responses: tuple[StepResponse, ...]
+
+
+def episode_figures(log: FlightLog, seed: int, from_start: bool) -> EpisodeFigures:
+    """The figures of one flown episode. ``from_start``: the episode start is the one response
+    (a task without target steps) instead of the commanded changes."""
+    obs = np.asarray(log.observations, dtype=np.float64)
+    finite = np.isfinite(obs).all(axis=1)
+    obs = obs[finite]
+    actions = np.clip(np.asarray(log.actions, dtype=np.float64)[finite], -1.0, 1.0)
+    in_band = np.asarray(log.in_band, dtype=bool)[finite]
+    changed = np.asarray(log.target_changed, dtype=bool)[finite]
+    time_s = log.time_s[finite]
+    starts = [0] if from_start else np.flatnonzero(changed).tolist()
+    ends = [*starts[1:], len(obs)] if starts else []  # a crash may come before any change
+    responses = tuple(
+        step_response(obs[a:b], in_band[a:b], time_s[a:b], 0.0 if from_start else time_s[a])
+        for a, b in zip(starts, ends, strict=True)
+    )
+    return EpisodeFigures(
+        seed=seed,
+        outcome=log.outcome,
+        crashed=log.terminated,
+        steps=len(obs),
+        duration_s=len(log.rewards) / log.agent_hz,
+        in_band_pct=100.0 * float(in_band.mean()),
+        heading_5deg_pct=100.0 * float(np.mean(np.abs(obs[:, HEADING_ERROR]) <= HEADING_TIGHT_DEG)),
+        altitude_rms_ft=_rms(obs[:, ALTITUDE_ERROR]),
+        heading_rms_deg=_rms(obs[:, HEADING_ERROR]),
+        max_bank_deg=float(np.max(np.abs(obs[:, ROLL]))),
+        smoothness=float(np.mean(np.abs(np.diff(actions, axis=0)))) if len(actions) > 1 else 0.0,
+        responses=responses,
+    )
+
+
+def step_response(
+    obs: np.ndarray, in_band: np.ndarray, time_s: np.ndarray, start_s: float
+) -> StepResponse:
+    """Settle time and overshoots over one response's segment of rows (see the module doc)."""
+    outside = np.flatnonzero(~in_band)
+    settled = not outside.size or outside[-1] < len(in_band) - 1
+    settle_at = outside[-1] + 1 if outside.size else 0
+    return StepResponse(
+        start_s=float(start_s),
+        settled=bool(settled),
+        settle_s=float(time_s[settle_at] - start_s) if settled else None,
+        altitude_overshoot_ft=_overshoot(obs[:, ALTITUDE_ERROR]),
+        heading_overshoot_deg=_overshoot(np.unwrap(obs[:, HEADING_ERROR], period=360.0)),
+    )
+
+
+def _overshoot(error: np.ndarray) -> float:
+    """The largest excursion past zero error away from the first error's side, or 0."""
+    return max(0.0, float(np.max(-np.sign(error[0]) * error)))
+
+
+def _rms(values: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(values))))
 
 
 def summarize(log: FlightLog, last_s: float = 60.0) -> dict[str, float | str]:
-    """Headline figures: outcome, time in band (whole flight and last ``last_s``), RMS errors."""
-    obs = np.asarray(log.observations, dtype=np.float64)
-    actions = np.asarray(log.actions, dtype=np.float64)
+    """A flight's headline figures for a person (``skybridge up``, ``agent fly``): those of
+    :func:`episode_figures`, the return, and the time in band over the last ``last_s``."""
+    figures = episode_figures(log, seed=0, from_start=True)
     in_band = np.asarray(log.in_band, dtype=bool)
     last = max(1, round(last_s * log.agent_hz))
     return {
-        "outcome": log.outcome,
-        "duration_s": len(log.rewards) / log.agent_hz,
+        "outcome": figures.outcome,
+        "duration_s": figures.duration_s,
         "return": float(np.sum(log.rewards)),
-        "in_band_pct": 100.0 * float(in_band.mean()),
+        "in_band_pct": figures.in_band_pct,
         "in_band_last_min_pct": 100.0 * float(in_band[-last:].mean()),
-        "altitude_rms_ft": float(np.sqrt(np.mean(obs[:, 9] ** 2))),
-        "heading_rms_deg": float(np.sqrt(np.mean(obs[:, 10] ** 2))),
-        "max_bank_deg": float(np.max(np.abs(obs[:, 5]))),
-        "mean_abs_control_change": float(np.mean(np.abs(np.diff(actions, axis=0))))
-        if len(actions) > 1
-        else 0.0,
+        "altitude_rms_ft": figures.altitude_rms_ft,
+        "heading_rms_deg": figures.heading_rms_deg,
+        "max_bank_deg": figures.max_bank_deg,
+        "mean_abs_control_change": figures.smoothness,
     }

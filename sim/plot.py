@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from sim.c172 import ACTION_FIELDS
-from sim.flight import FlightLog
+from sim.flight import ALTITUDE, HEADING_ERROR, FlightLog
 
 
 def plot_flight(log: FlightLog, path: str | Path, title: str = "") -> Path:
@@ -21,10 +21,10 @@ def plot_flight(log: FlightLog, path: str | Path, title: str = "") -> Path:
     t = log.time_s
     obs = np.asarray(log.observations, dtype=np.float64)
     targets = np.asarray(log.targets, dtype=np.float64)
-    heading = _break_at_wraps((targets[:, 0] - obs[:, 10]) % 360.0)
+    heading = _break_at_wraps((targets[:, 0] - obs[:, HEADING_ERROR]) % 360.0)
 
     fig, (ax_alt, ax_hdg, ax_ctl) = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
-    ax_alt.plot(t, obs[:, 3], label="altitude")
+    ax_alt.plot(t, obs[:, ALTITUDE], label="altitude")
     ax_alt.plot(t, targets[:, 1], "--", label="target")
     ax_alt.set_ylabel("altitude [ft MSL]")
     ax_alt.legend(loc="best")

@@ -31,7 +31,7 @@ def start_router(endpoint: str):
 
 def start_bridge_process(router: str, name: str, count: int, *extra: str) -> subprocess.Popen:
     """``skybridge bridge`` as its own process, connected to ``router``."""
-    command = [sys.executable, "-m", "sim.cli", "bridge", "--count", str(count), "--name", name]
+    command = [sys.executable, "-m", "skybridge", "bridge", "--count", str(count), "--name", name]
     return subprocess.Popen(
         [*command, "--connect", router, *extra], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
     )

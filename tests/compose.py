@@ -142,7 +142,7 @@ class LocalStack:
         """A ``skybridge ...`` argv of service ``name`` as a local command line."""
         if argv[0] != "skybridge":
             raise ValueError(f"{name}: not a skybridge command line: {argv}")
-        return [sys.executable, "-m", "sim.cli", *(self.rewrite(name, arg) for arg in argv[1:])]
+        return [sys.executable, "-m", "skybridge", *(self.rewrite(name, arg) for arg in argv[1:])]
 
     def command(self, name: str) -> list[str]:
         service = self.model["services"][name]

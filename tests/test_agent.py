@@ -8,17 +8,17 @@ import pytest
 import torch
 
 import sim
-from agent.networks import ActorCritic, NetworkConfig
-from agent.normalization import RunningNormalizer
-from agent.onpolicy import OnPolicyConfig, gae, smoothness_penalty
-from agent.policy import load_policy
-from agent.sims import (
+from agent.agent_sims import (
     C172_OBSERVATION_BOUNDS,
     C172_PROGRESS_ALTITUDE_FT,
     C172_PROGRESS_CAP,
     C172_PROGRESS_HEADING_DEG,
     c172_progress,
 )
+from agent.networks import ActorCritic, NetworkConfig
+from agent.normalization import RunningNormalizer
+from agent.onpolicy import OnPolicyConfig, gae, smoothness_penalty
+from agent.policy import load_policy
 from agent.trainer import Trainer, make_config
 
 SHORT = {"episode_s": 6.0}

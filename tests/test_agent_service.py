@@ -15,26 +15,25 @@ from pathlib import Path
 
 import pytest
 
-from agent.fly import Autopilot
+from agent.agent_sims import AGENT_SIMS
 from agent.governor import GovernedPolicy
-from agent.policy import load_file, load_policy
+from agent.policy import SHIPPED_C172_POLICY, load_policy
 from agent.residual import ResidualPolicy
-from agent.service import MODE_VARIABLE
-from agent.sims import AGENT_SIMS
+from agent.save_util import load_file
 from agent.trainer import CHECKPOINT_FORMAT
 from bridge.client import RemoteEnv
 from bridge.protocol import AgentKeys, AgentStatus, AgentTarget, TrainingMetrics, decode, encode
 from bridge.session import open_session
 from recordings.reader import iter_messages, open_recording
-from sim.cli import main
 from sim.tasks import wrap_degrees
+from skybridge.cli import main
+from skybridge.fly import Autopilot
+from skybridge.service import MODE_VARIABLE
 from tests.bus import free_endpoint, sigterm_once_written, wait_until
-
-SHIPPED_POLICY = Path(__file__).parents[1] / "agent" / "policies" / "c172.pt"
 
 
 def skybridge(*args: str) -> list[str]:
-    return [sys.executable, "-m", "sim.cli", *args]
+    return [sys.executable, "-m", "skybridge", *args]
 
 
 def test_fly_turns_to_a_target_put_on_the_agent_key(router_endpoint, hosted):
@@ -42,7 +41,7 @@ def test_fly_turns_to_a_target_put_on_the_agent_key(router_endpoint, hosted):
     with contextlib.ExitStack() as stack:
         session = open_session(connect=[router_endpoint])
         stack.callback(session.close)
-        autopilot = Autopilot(session, load_policy(SHIPPED_POLICY), "fly", name="ap-test")
+        autopilot = Autopilot(session, load_policy(SHIPPED_C172_POLICY), "fly", name="ap-test")
         statuses: queue.SimpleQueue[AgentStatus] = queue.SimpleQueue()
         status_sub = session.declare_subscriber(
             autopilot.keys.status,
@@ -271,7 +270,7 @@ def test_eval_json_has_every_figure_for_policy_and_baseline():
             "agent",
             "eval",
             "--policy",
-            str(SHIPPED_POLICY),
+            str(SHIPPED_C172_POLICY),
             "--episodes",
             "2",
             "--scenarios",
@@ -288,7 +287,7 @@ def test_eval_json_has_every_figure_for_policy_and_baseline():
     report = json.loads(result.stdout)
     assert report["seeds"] == [0, 1]
     policies = report["scenarios"]["S1"]["policies"]
-    assert set(policies) == {load_policy(SHIPPED_POLICY).name, "pid"}
+    assert set(policies) == {load_policy(SHIPPED_C172_POLICY).name, "pid"}
     figures = {
         "crashes",
         "in_band_pct",
@@ -329,7 +328,7 @@ def test_eval_record_flies_every_episode_through_the_bus_into_one_mcap(tmp_path)
     recording = tmp_path / "eval.mcap"
     result = subprocess.run(
         skybridge(
-            "agent", "eval", "--policy", str(SHIPPED_POLICY), "--episodes", "2",
+            "agent", "eval", "--policy", str(SHIPPED_C172_POLICY), "--episodes", "2",
             "--scenarios", "S1", "--workers", "1", "--json", "--record", str(recording),
             "--router", free_endpoint(),
         ),
@@ -348,6 +347,9 @@ def test_eval_record_flies_every_episode_through_the_bus_into_one_mcap(tmp_path)
             bridge = topic.split("/")[2]
             ends[bridge] = ends.get(bridge, 0) + 1
     # Each policy flew its two S1 episodes on a bridge of its own, and each ended on the bus.
-    policy = re.sub(r"[^A-Za-z0-9_.-]", "_", load_policy(SHIPPED_POLICY).name)
+    policy = re.sub(r"[^A-Za-z0-9_.-]", "_", load_policy(SHIPPED_C172_POLICY).name)
     assert ends == {"eval-S1-pid-0": 2, f"eval-S1-{policy}-0": 2}
-    assert set(report["scenarios"]["S1"]["policies"]) == {load_policy(SHIPPED_POLICY).name, "pid"}
+    assert set(report["scenarios"]["S1"]["policies"]) == {
+        load_policy(SHIPPED_C172_POLICY).name,
+        "pid",
+    }

@@ -11,7 +11,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import sim
-from bridge.client import BridgeError, BridgeRejected, RemoteEnv, RemoteVectorEnv
+from bridge.bus import BridgeError, BridgeRejected
+from bridge.client import RemoteEnv, RemoteVectorEnv
 from bridge.protocol import (
     STATES_PER_MESSAGE,
     Control,

@@ -303,6 +303,52 @@ def test_malformed_ctrl_puts_are_dropped_and_change_nothing(fuzzed):
         assert wait_until(lambda a=action: bridge._controls[0] == a)  # still listening
 
 
+# What an attacker tried that the seeded shapes above never made (issue 22, point 6): each was
+# answered as an ``internal`` error, or raised inside the ctrl subscriber's callback.
+DEEP = b'{"a":' * 3000 + b"1" + b"}" * 3000
+ODD_CHUNKS = ("\u00b2", "9" * 5000, "0x1", "1" * 6)  # isdigit() is true for the superscript
+ATTACK_PAYLOADS = {
+    "reset": [
+        b'{"seeds": [1], "options": {"target": {"altitude_ft": 1' + b"0" * 400 + b"}}}",
+        b'{"seeds": [1], "options": ' + DEEP + b"}",
+        b'{"seeds": [1], "options": {"target": ' + b"[" * 1500 + b"]" * 1500 + b"}}",
+    ],
+    "step": [b'{"actions": ' + b"[" * 1500 + b"]" * 1500 + b"}", DEEP],
+}
+
+
+def test_attackers_inputs_are_refused_as_bad_input_not_internal(fuzzed):
+    bridge, client = fuzzed
+    before, counts = bridge_state(bridge, client), bridge.diagnostics()
+    sent = 0
+    for chunk in ODD_CHUNKS:
+        for payload in (encode(ResetRequest(seeds=[1])), DEEP):
+            (reply,) = list(client.get(f"{KEYS.base}/{chunk}/reset", payload=payload, timeout=10))
+            assert decode(reply.err.payload.to_bytes(), ErrorReply).code == "unknown_key", chunk
+            sent += 1
+    for verb, payloads in ATTACK_PAYLOADS.items():
+        for payload in payloads:
+            for key in (KEYS.verb(verb), KEYS.instance_verb(0, verb)):
+                (reply,) = list(client.get(key, payload=payload, timeout=10))
+                error = decode(reply.err.payload.to_bytes(), ErrorReply)
+                assert error.code in ("invalid", "malformed"), (key, payload[:60], error)
+                sent += 1
+    assert bridge.diagnostics().rejected_queries - counts.rejected_queries == sent
+    assert bridge_state(bridge, client) == before
+
+    ctrl = [
+        (f"{KEYS.base}/{chunk}/ctrl", encode(Control(action=[0.0] * 4))) for chunk in ODD_CHUNKS
+    ]
+    ctrl += [(KEYS.instance_verb(0, "ctrl"), payload) for payload in (DEEP, b"[" * 1500)]
+    for key, payload in ctrl:
+        client.put(key, payload)
+    assert wait_until(
+        lambda: bridge.diagnostics().dropped_ctrl - counts.dropped_ctrl == len(ctrl), timeout=10
+    ), bridge.diagnostics()
+    assert bridge.diagnostics().last_error.startswith("ctrl ")
+    assert bridge_state(bridge, client) == before
+
+
 # -- the adapters ---------------------------------------------------------------------------
 
 HEADERS = (b"CONN", b"SIMU", b"CTRL", b"GETC", b"POSI", b"GETP", b"DREF", b"GETD", b"TEXT")

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 import sim
-from bridge.client import BridgeLost, RemoteVectorEnv
+from bridge.bus import BridgeLost
+from bridge.client import RemoteVectorEnv
 from tests.bus import start_bridge_process, stop
 
 CRUISE = np.array([0.0, 0.0, 0.0, 0.5], dtype=np.float32)
@@ -121,7 +122,7 @@ def test_router_command_reports_a_busy_or_bad_endpoint(router_endpoint):
         ("nonsense", "Endpoints must be"),
     ):
         result = subprocess.run(
-            [sys.executable, "-m", "sim.cli", "router", "--listen", endpoint],
+            [sys.executable, "-m", "skybridge", "router", "--listen", endpoint],
             capture_output=True,
             text=True,
             timeout=60,

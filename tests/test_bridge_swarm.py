@@ -11,10 +11,11 @@ import pytest
 from pettingzoo.test import parallel_api_test
 
 from agent import load_policy
-from bridge.client import BridgeRejected, Bus, RemoteEnv, RemoteParallelEnv
+from bridge.bus import BridgeRejected, Bus
+from bridge.client import RemoteEnv, RemoteParallelEnv
 from bridge.protocol import AgentsStepReply, AgentsStepRequest, ResetReply, ResetRequest
 from sim import swarm
-from sim.cli import main
+from skybridge.cli import main
 from tests.bus import start_bridge_process, stop
 
 AGENTS = ("agent_1", "agent_2", "agent_3")

@@ -25,6 +25,7 @@ import socket
 import struct
 import subprocess
 import time
+import tomllib
 from pathlib import Path
 
 import jsonschema
@@ -32,11 +33,11 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from agent.service import MODE_VARIABLE
 from bridge.protocol import AgentKeys, AgentStatus, Keys, ServiceKeys, States, decode
 from bridge.sims import parse_sim
 from recordings.reader import iter_messages, open_recording
-from sim.cli import build_parser
+from skybridge.cli import build_parser
+from skybridge.service import MODE_VARIABLE
 from tests.bus import free_endpoint, wait_until
 from tests.compose import (
     REPO,
@@ -162,8 +163,8 @@ def test_the_agent_flies_or_trains_as_its_environment_variable_says(model):
     agent = model["services"]["agent"]
     assert agent["environment"] == {MODE_VARIABLE: "fly"}
     args = parse(agent["command"])
-    assert args.fly.handler.__module__ == "agent.fly"
-    assert args.train.handler.__module__ == "agent.train"
+    assert args.fly.handler.__module__ == "skybridge.fly"
+    assert args.train.handler.__module__ == "skybridge.train"
     assert args.train.remote
     assert load_compose(env={MODE_VARIABLE: "train"})["services"]["agent"]["environment"] == {
         MODE_VARIABLE: "train"
@@ -213,9 +214,9 @@ def test_each_service_runs_as_its_own_zenoh_identity_with_its_file_mounted(model
     # The adapters have identities of their own, with only the rights their protocols need
     # (docs/security.md); only the agent steps and resets; the recorder reads.
     assert identities == {
-        "bridge": "bridge",
-        "bridge-drone": "bridge",
-        "bridge-swarm": "bridge",
+        "bridge": "bridge-c172",
+        "bridge-drone": "bridge-drone",
+        "bridge-swarm": "bridge-swarm",
         "agent": "agent",
         "recorder": "recorder",
         "mavlink": "mavlink",
@@ -269,6 +270,11 @@ def test_the_dockerfile_installs_the_cpu_torch_pin_and_runs_as_a_user():
     assert "ENTRYPOINT []" in instructions
     ignored = (REPO / ".dockerignore").read_text().split()
     assert {".venv", "runs", ".git", "docker/zenoh", "docker/secrets"} <= set(ignored)
+    # Every package the project installs is in the image (the application's too).
+    found = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    packages = {pattern.rstrip("*") for pattern in found["packages"]["find"]["include"]}
+    copied = {line.split()[1] for line in instructions[:project_line] if line.startswith("COPY")}
+    assert packages <= copied
 
 
 # -- the stack, as local processes --------------------------------------------------------------

@@ -13,12 +13,13 @@ import numpy as np
 import pytest
 import torch
 
+from agent.agent_sims import AGENT_SIMS
 from agent.landing import evaluate_landing
 from agent.networks import ActorCritic
 from agent.normalization import RunningNormalizer
 from agent.onpolicy import RolloutCollector
-from agent.policy import BERNOULLI_POLICY_FORMAT, POLICY_LOADERS, load_file, load_policy
-from agent.sims import AGENT_SIMS
+from agent.policy import BERNOULLI_POLICY_FORMAT, POLICY_LOADERS, load_policy
+from agent.save_util import load_file
 from agent.trainer import Trainer, make_config
 from bridge.client import RemoteVectorEnv
 from bridge.server import Bridge
@@ -33,7 +34,7 @@ SHIPPED = {
 
 
 def skybridge(*args: str) -> list[str]:
-    return [sys.executable, "-m", "sim.cli", *args]
+    return [sys.executable, "-m", "skybridge", *args]
 
 
 def drone_config(algo: str, **overrides):

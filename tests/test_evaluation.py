@@ -9,15 +9,13 @@ from agent.evaluation import (
     SCENARIOS,
     Figures,
     PolicySpec,
-    StepResponse,
     acceptance,
-    episode_figures,
     evaluate,
     evaluate_suite,
     load,
     render_table,
 )
-from sim.flight import FlightLog, fly_episode
+from sim.flight import FlightLog, StepResponse, episode_figures, fly_episode
 
 SHORT = {"episode_s": 20.0, "target_steps": {"count": 2}}
 S1_SHORT = dataclasses.replace(SCENARIOS["S1"], overrides={"episode_s": 20.0})

@@ -270,7 +270,7 @@ def test_a_step_cut_by_a_lost_bridge_is_masked_and_its_episodes_are_not_counted(
 
 WRITE_FOREVER = """
 import sys, torch
-from agent.policy import atomic_save
+from agent.save_util import atomic_save
 from agent.trainer import CHECKPOINT_FORMAT
 weights = torch.randn(8_000_000)  # 32 MB: nearly all the time goes into writing
 for written in range(1_000_000):

@@ -6,7 +6,7 @@ import pytest
 
 from bridge.protocol import Keys, ServiceKeys
 from bridge.session import open_session
-from sim.cli import main
+from skybridge.cli import main
 
 
 def health(router_endpoint: str, token: str, timeout: str = "1") -> int:

@@ -22,9 +22,9 @@ from agent.maddpg import (
     gumbel_softmax,
     make_config,
 )
-from agent.policy import load_file
+from agent.save_util import load_file
 from sim import swarm
-from sim.cli import main
+from skybridge.cli import main
 from tests.bus import sigterm_once_written
 
 POLICIES = Path(__file__).parents[1] / "agent" / "policies"
@@ -32,7 +32,7 @@ FAST = {"num_envs": 10, "batch_size": 256, "learning_starts": 2000, "update_ever
 
 
 def skybridge(*args: str) -> list[str]:
-    return [sys.executable, "-m", "sim.cli", *args]
+    return [sys.executable, "-m", "skybridge", *args]
 
 
 def test_replay_sampling_aligns_every_agents_part_of_one_transition():

@@ -16,13 +16,11 @@ import sys
 import threading
 import time
 from collections import defaultdict
-from pathlib import Path
 
 import pytest
 from rich.console import Console
 
-from agent.fly import Autopilot
-from agent.policy import load_policy
+from agent.policy import SHIPPED_C172_POLICY, load_policy
 from bridge.client import Bus, RemoteEnv
 from bridge.mavlink import (
     MODE_AUTOPILOT,
@@ -33,14 +31,13 @@ from bridge.mavlink import (
     mavutil,
     read_signing_key,
 )
-from bridge.monitor import table
 from bridge.protocol import Keys
 from bridge.session import open_session
-from sim.cli import main
-from sim.fdm import M_PER_FT as FT
+from sim.units import M_PER_FT as FT
+from skybridge.cli import main
+from skybridge.fly import Autopilot
+from skybridge.monitor import table
 from tests.bus import serving_mavlink, start_bridge_process, stop, wait_until
-
-SHIPPED_POLICY = Path(__file__).parents[1] / "agent" / "policies" / "c172.pt"
 
 KEY = bytes(range(32))
 
@@ -67,7 +64,7 @@ def flying(router_endpoint, hosted, signing_key=None, adapter=True):
     with contextlib.ExitStack() as stack:
         session = open_session(connect=[router_endpoint])
         stack.callback(session.close)
-        autopilot = Autopilot(session, load_policy(SHIPPED_POLICY), "mav", name="ap-mav")
+        autopilot = Autopilot(session, load_policy(SHIPPED_C172_POLICY), "mav", name="ap-mav")
         stack.callback(autopilot.close)
         flight = threading.Thread(target=autopilot.fly_realtime, args=(None,))
         flight.start()
@@ -305,7 +302,7 @@ def test_signing_rejects_unsigned_and_wrongly_signed_commands(router_endpoint, h
 
 
 def skybridge(*args: str) -> list[str]:
-    return [sys.executable, "-m", "sim.cli", *args]
+    return [sys.executable, "-m", "skybridge", *args]
 
 
 def test_malformed_state_publications_are_counted_and_change_nothing(router_endpoint, hosted):

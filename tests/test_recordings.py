@@ -22,13 +22,13 @@ from bridge.server import Bridge
 from bridge.session import open_session
 from bridge.sims import SIMS
 from recordings.channels import BUS, DERIVED, SOURCE
-from recordings.cli import recording_path
 from recordings.foxglove import Deriver, LocationFix
 from recordings.inspect import inspect_recording, recover
 from recordings.recorder import Recorder, RecorderConfig, recording
 from recordings.replay import ReplayConfig, replay
 from sim.c172 import C172Env
-from sim.cli import main
+from skybridge.cli import main
+from skybridge.recordings import recording_path
 from tests.bus import wait_until
 
 FOXGLOVE = Path(__file__).parent / "data" / "foxglove"

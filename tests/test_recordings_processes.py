@@ -21,7 +21,9 @@ from bridge.protocol import State, States, decode, encode
 from bridge.session import open_session
 from recordings.inspect import inspect_recording
 from recordings.process import RecorderProcess, RecordingFailed, recording_process
-from sim.cli import main
+from recordings.reader import MAGIC
+from recordings.recorder import LIBRARY
+from skybridge.cli import main
 from tests.bus import free_endpoint, stop, wait_until
 from tests.test_recordings import payloads
 
@@ -30,7 +32,7 @@ RATE_HZ = 400
 
 
 def start_recorder(router: str, path: Path) -> subprocess.Popen:
-    command = [sys.executable, "-m", "sim.cli", "record", "-o", str(path), "--connect", router]
+    command = [sys.executable, "-m", "skybridge", "record", "-o", str(path), "--connect", router]
     return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -155,7 +157,11 @@ def test_record_process_stops_with_its_parent_and_leaves_a_finished_file(router_
         assert wait_until(lambda: exited(child), timeout=15)
     finally:
         stop(parent)
-    assert inspect_recording(path).messages >= 0  # finished: no --recover needed
+    # Finished, so no --recover needed: the closing magic is written and the summary reads.
+    assert path.read_bytes()[-len(MAGIC) :] == MAGIC
+    inspection = inspect_recording(path)
+    assert inspection.library == LIBRARY
+    assert inspection.messages == 0  # nothing was published on that bus
 
 
 def test_record_process_errors_are_clear(router_endpoint, tmp_path):
@@ -184,7 +190,7 @@ def test_train_record_in_process_records_every_update(tmp_path):
 
 def test_a_recorder_that_dies_is_reported_when_the_command_ends(tmp_path):
     path, run_dir = tmp_path / "died.mcap", tmp_path / "run"
-    command = [sys.executable, "-m", "sim.cli", "agent", "train", "--sim", "c172", "--quiet"]
+    command = [sys.executable, "-m", "skybridge", "agent", "train", "--sim", "c172", "--quiet"]
     command += ["--algo", "ppo", "--num-envs", "2", "--steps", "4096", "--run-dir", str(run_dir)]
     command += ["--record", str(path), "--connect", free_endpoint()]
     train = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -8,11 +8,11 @@ import pytest
 import torch
 
 import sim
+from agent.agent_sims import C172_OBSERVATION_BOUNDS
 from agent.networks import NetworkConfig, make_actor
 from agent.normalization import RunningNormalizer
 from agent.policy import load_policy, save_policy
 from agent.residual import PIDRows, ResidualConfig, ResidualPolicy, ResidualVectorEnv
-from agent.sims import C172_OBSERVATION_BOUNDS
 from sim.baseline import PIDAutopilot
 from sim.c172 import C172Env
 

@@ -75,7 +75,7 @@ def test_one_trainer_spans_three_bridges_on_three_hosts(tmp_path):
 
         steps = 3 * PER_BRIDGE * 64  # one PPO update
         trained = subprocess.run(
-            [sys.executable, "-m", "sim.cli", "agent", "train", "--remote", "--quiet",
+            [sys.executable, "-m", "skybridge", "agent", "train", "--remote", "--quiet",
              "--num-envs", str(3 * PER_BRIDGE), "--steps", str(steps),
              "--run-dir", str(tmp_path / "run"), "--connect", connect[0]],
             capture_output=True, text=True, timeout=120, check=False,
@@ -97,4 +97,8 @@ def test_hosts_are_removed_afterwards_and_loopback_is_the_fallback():
         assert [host.address for host in hosts.hosts] == ["127.0.0.1", "127.0.0.1"]
         assert hosts.router_endpoints(7000) == ["tcp/127.0.0.1:7000"]
         assert "loopback asked for" in hosts.description
-        assert hosts.hosts[0].bridge_command(7000, "b", 1)[:3] == [sys.executable, "-m", "sim.cli"]
+        assert hosts.hosts[0].bridge_command(7000, "b", 1)[:3] == [
+            sys.executable,
+            "-m",
+            "skybridge",
+        ]

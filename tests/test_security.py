@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from agent.policy import SHIPPED_C172_POLICY
 from bridge.protocol import (
     AgentTarget,
     BridgeInfo,
@@ -37,7 +38,7 @@ from bridge.protocol import (
 from bridge.server import Bridge
 from bridge.session import open_session, session_config
 from bridge.sims import SIMS
-from sim.cli import build_parser, main
+from skybridge.cli import build_parser, main
 from tests.bus import free_endpoint, stop, subscribe_states, wait_until
 
 REPOSITORY = Path(__file__).resolve().parent.parent
@@ -45,14 +46,13 @@ ZENOH_CONFIGS = REPOSITORY / "docker" / "zenoh"
 READ_ONLY = ("recorder", "monitor")
 DENIED_QUERY_TIMEOUT_S = 1.0
 TARGET_KEY = "skybridge/agent/pilot/target"
-SHIPPED_POLICY = REPOSITORY / "agent" / "policies" / "c172.pt"
 
 
 @pytest.fixture(scope="module")
 def secured_router():
     """``skybridge router`` on the shipped router.json5, listening on a free loopback port."""
     endpoint = free_endpoint()
-    command = [sys.executable, "-m", "sim.cli", "router", "--listen", endpoint]
+    command = [sys.executable, "-m", "skybridge", "router", "--listen", endpoint]
     process = subprocess.Popen(
         [*command, "--zenoh-config", str(ZENOH_CONFIGS / "router.json5")],
         stdout=subprocess.DEVNULL,
@@ -70,7 +70,7 @@ def secured_router():
 
 @pytest.fixture(scope="module")
 def bus(secured_router):
-    """Open client sessions on the shipped identities; a bridge ``guarded`` on the bridge one."""
+    """Open client sessions on the shipped identities; the bridge ``c172`` on its own one."""
     with contextlib.ExitStack() as stack:
 
         def identity(name: str) -> zenoh.Session:
@@ -79,7 +79,7 @@ def bus(secured_router):
             stack.callback(session.close)
             return session
 
-        bridge = Bridge(identity("bridge"), SIMS["c172"], "hold", 1, "guarded", "skybridge")
+        bridge = Bridge(identity("bridge-c172"), SIMS["c172"], "hold", 1, "c172", "skybridge")
         bridge.start()
         stack.callback(bridge.close)
         yield identity, bridge
@@ -92,7 +92,7 @@ def query(session: zenoh.Session, key: str, request=None, timeout: float = 10.0)
 
 
 def telemetry(session: zenoh.Session) -> dict:
-    (reply,) = query(session, Keys("c172", "guarded").instance_verb(0, "get"), GetRequest())
+    (reply,) = query(session, Keys("c172", "c172").instance_verb(0, "get"), GetRequest())
     return decode(reply.ok.payload.to_bytes(), GetReply).values[0]
 
 
@@ -100,7 +100,7 @@ def achieved(bridge: Bridge, agent: zenoh.Session, session: zenoh.Session) -> se
     """What ``session`` achieves of everything the bus offers that changes the aircraft's
     state, all tried at once: the queries that got an answer, and the puts that reached the
     bridge or (heard by ``agent``) the autopilot."""
-    keys = Keys("c172", "guarded")
+    keys = Keys("c172", "c172")
     targets: queue.SimpleQueue[str] = queue.SimpleQueue()
     listener = agent.declare_subscriber(TARGET_KEY, lambda s: targets.put(str(s.key_expr)))
     time.sleep(0.3)  # the subscription reaches the router
@@ -136,7 +136,7 @@ def achieved(bridge: Bridge, agent: zenoh.Session, session: zenoh.Session) -> se
 def assert_unmoved(bridge: Bridge, agent: zenoh.Session, attacker: zenoh.Session) -> None:
     """``attacker`` tries everything and achieves nothing: the bridge served none of its
     queries, and the aircraft is where it was, neither paused nor reset."""
-    keys = Keys("c172", "guarded")
+    keys = Keys("c172", "c172")
     before, counts = telemetry(agent), bridge.diagnostics()
     assert achieved(bridge, agent, attacker) == set()
     after = bridge.diagnostics()
@@ -153,9 +153,9 @@ def assert_unmoved(bridge: Bridge, agent: zenoh.Session, attacker: zenoh.Session
 def test_the_agent_identity_steps_resets_and_puts_controls(bus):
     identity, bridge = bus
     agent = identity("agent")
-    keys = Keys("c172", "guarded")
+    keys = Keys("c172", "c172")
     (info,) = query(agent, keys.verb("info"))
-    assert decode(info.ok.payload.to_bytes(), BridgeInfo).bridge == "guarded"
+    assert decode(info.ok.payload.to_bytes(), BridgeInfo).bridge == "c172"
     (reset,) = query(agent, keys.instance_verb(0, "reset"), ResetRequest(seeds=[4]))
     assert reset.ok is not None
     before = telemetry(agent)
@@ -174,7 +174,7 @@ def test_the_agent_identity_steps_resets_and_puts_controls(bus):
 def test_a_read_only_identity_reads_but_cannot_move_the_aircraft(bus, name):
     identity, bridge = bus
     agent, reader = identity("agent"), identity(name)
-    keys = Keys("c172", "guarded")
+    keys = Keys("c172", "c172")
     query(agent, keys.instance_verb(0, "reset"), ResetRequest(seeds=[7]))
     states: queue.SimpleQueue[State] = queue.SimpleQueue()
     subscriber = subscribe_states(reader, keys, 0, states.put)
@@ -207,8 +207,65 @@ ADAPTER_RIGHTS = {
 def test_an_adapter_identity_may_do_its_job_and_no_more(bus, name):
     identity, bridge = bus
     agent = identity("agent")
-    query(agent, Keys("c172", "guarded").instance_verb(0, "reset"), ResetRequest(seeds=[5]))
+    query(agent, Keys("c172", "c172").instance_verb(0, "reset"), ResetRequest(seeds=[5]))
     assert achieved(bridge, agent, identity(name)) == ADAPTER_RIGHTS[name]
+
+
+def heard(reader: zenoh.Session, sender: zenoh.Session, keys: list[str]) -> set[str]:
+    """Which of ``keys`` a subscriber of ``reader`` hears when ``sender`` puts on each."""
+    received: queue.SimpleQueue[str] = queue.SimpleQueue()
+    subscriber = reader.declare_subscriber("skybridge/**", lambda s: received.put(str(s.key_expr)))
+    try:
+        time.sleep(0.3)  # the subscription reaches the router
+        for key in keys:
+            sender.put(key, b'{"marker": true}')
+        time.sleep(0.5)
+        found = set()
+        while not received.empty():
+            found.add(received.get_nowait())
+        return found & set(keys)
+    finally:
+        subscriber.undeclare()
+
+
+def test_a_bridge_identity_serves_and_publishes_under_its_own_name_only(bus):
+    """The c172 bridge's identity can neither be another bridge (serve its queries, answer
+    them with fake replies) nor publish another bridge's telemetry."""
+    identity, _ = bus
+    agent, own = identity("agent"), identity("bridge-c172")
+    impostor = Bridge(own, SIMS["c172"], "hold", 1, "impostor", "skybridge")
+    impostor.start()
+    try:
+        fake = own.declare_queryable(
+            "skybridge/drone/drone/**", lambda q: q.reply(q.key_expr, b'{"fake": true}')
+        )
+        time.sleep(0.3)
+        assert query(agent, Keys("c172", "impostor").verb("info"), timeout=1.0) == []
+        assert query(agent, "skybridge/drone/drone/info", timeout=1.0) == []
+        (info,) = query(agent, Keys("c172", "c172").verb("info"))  # its own name still serves
+        assert decode(info.ok.payload.to_bytes(), BridgeInfo).bridge == "c172"
+        fake.undeclare()
+    finally:
+        impostor.close()
+    foreign = ["skybridge/c172/other/state", "skybridge/drone/drone/state"]
+    mine = ["skybridge/c172/c172/diagnostics"]
+    assert heard(identity("recorder"), own, foreign + mine) == set(mine)
+
+
+def test_the_replay_identity_republishes_telemetry_and_nothing_else(bus):
+    identity, bridge = bus
+    agent, replay = identity("agent"), identity("replay")
+    telemetry_keys = [
+        "skybridge/c172/c172/state", "skybridge/c172/c172/0/event",
+        "skybridge/c172/c172/diagnostics", "skybridge/agent/pilot/status",
+    ]  # fmt: skip
+    commands = ["skybridge/c172/c172/0/ctrl", TARGET_KEY]
+    assert heard(identity("recorder"), replay, telemetry_keys + commands) == set(telemetry_keys)
+    token = replay.liveliness().declare_token("skybridge/c172/ghost")
+    assert list(agent.liveliness().get("skybridge/c172/ghost", timeout=1.0)) == []
+    token.undeclare()
+    query(agent, Keys("c172", "c172").instance_verb(0, "reset"), ResetRequest(seeds=[6]))
+    assert_unmoved(bridge, agent, replay)
 
 
 def test_a_session_without_credentials_never_reaches_the_bridge(bus, secured_router):
@@ -247,7 +304,7 @@ def test_a_wrong_password_is_refused(secured_router, tmp_path):
 def test_peers_with_a_dictionary_would_bypass_the_acl(secured_router):
     """Why the identity configs are clients: a peer that also verifies credentials accepts a
     direct link from any identity, and what comes over it never meets the router's ACL."""
-    listen, key = free_endpoint(), "skybridge/c172/guarded/0/ctrl"
+    listen, key = free_endpoint(), "skybridge/c172/c172/0/ctrl"
     base = session_config("peer", [secured_router], [listen], ZENOH_CONFIGS / "agent.json5")
     base.insert_json5(
         "transport/auth/usrpwd/dictionary_file", f'"{ZENOH_CONFIGS / "credentials.txt"}"'
@@ -327,7 +384,7 @@ def test_multicast_scouting_stays_off_whatever_the_file_says(tmp_path):
     [
         (["bridge"], None, "no such file"),
         (["record", "--output", "{tmp}/r.mcap"], '{ mode: "client", connect: {', "zenoh config"),
-        (["agent", "fly", "--policy", str(SHIPPED_POLICY)], '{ mode: "pilot" }', "`pilot`"),
+        (["agent", "fly", "--policy", str(SHIPPED_C172_POLICY)], '{ mode: "pilot" }', "`pilot`"),
         (["xpc"], "{ listen_here: 1 }", "unknown field `listen_here`"),
         (
             ["router", "--listen", "tcp/127.0.0.1:0"],

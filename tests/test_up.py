@@ -22,8 +22,8 @@ from bridge.embedded import embedded_router
 from bridge.mavlink import mav, mavutil
 from recordings.inspect import inspect_recording
 from recordings.reader import iter_messages, open_recording
-from sim.cli import main
-from sim.fdm import M_PER_FT
+from sim.units import M_PER_FT
+from skybridge.cli import main
 from tests.bus import free_endpoint, stop
 
 SKYBRIDGE = Path(sys.executable).with_name("skybridge")

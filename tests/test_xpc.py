@@ -18,8 +18,8 @@ from hypothesis import strategies as st
 from bridge.client import RemoteEnv
 from bridge.session import open_session
 from bridge.xpc import XpcServer
-from sim.cli import main
-from sim.fdm import M_PER_FT as FT
+from sim.units import M_PER_FT as FT
+from skybridge.cli import main
 from tests.bus import wait_until
 
 NO_CHANGE = -998.0
@@ -221,6 +221,38 @@ def test_pauses_controls_and_places_the_aircraft(router_endpoint, hosted):
         client.pause(105)  # no aircraft 5
         assert wait_until(lambda: server.counts["rejected"] == 2)
         assert server.counts["malformed"] == 0
+
+
+def test_posi_sentinels_keep_their_values_before_any_conversion(router_endpoint, hosted):
+    """-998 means "unchanged" for every POSI value, the heading too (-998 % 360 is 82 deg),
+    so an all -998 POSI moves nothing (a lockstep aircraft: its state only changes if set)."""
+    hosted("xpc-lockstep", 1)
+    with contextlib.ExitStack() as stack:
+        session = open_session(connect=[router_endpoint])
+        stack.callback(session.close)
+        server = XpcServer(session, "xpc-lockstep", port=0)
+        stack.callback(server.close)
+        thread = threading.Thread(target=server.serve)
+        thread.start()
+        stack.callback(thread.join, 5.0)
+        stack.callback(server.stop.set)
+        client = XpcClient(server.address[1])
+        stack.callback(client.close)
+        probe = RemoteEnv("c172", "xpc-lockstep", 0, connect=[router_endpoint])
+        stack.callback(probe.close)
+        probe.reset(seed=4)
+        before = probe.telemetry()
+
+        client.posi(*[NO_CHANGE] * 6)
+        client.getp()  # answered after the POSI: datagrams are handled in order
+        assert probe.telemetry() == before
+        client.posi(NO_CHANGE, NO_CHANGE, 2000.0, NO_CHANGE, NO_CHANGE, NO_CHANGE, legacy=True)
+        client.getp()
+        after = probe.telemetry()
+        assert after["altitude_ft"] == pytest.approx(2000.0 / FT, abs=1.0)
+        assert after["heading_true_deg"] == pytest.approx(before["heading_true_deg"], abs=0.5)
+        assert after["latitude_deg"] == pytest.approx(before["latitude_deg"], abs=1e-6)
+        assert server.counts["malformed"] == server.counts["rejected"] == 0
 
 
 def test_conn_moves_the_replies_to_another_port(router_endpoint, hosted):

@@ -18,6 +18,9 @@ from agent.residual import ResidualConfig
 from sim.c172 import OBSERVATION_INDEX
 from sim.drone import VARIANTS as DRONE_VARIANTS
 
+ALTITUDE_ERROR = OBSERVATION_INDEX["altitude_error"]
+HEADING_ERROR = OBSERVATION_INDEX["heading_error"]
+
 # How a C172 policy sees the 11 observations (see agent.normalization). Altitude errors beyond
 # +-300 ft and heading errors beyond +-45 deg look like the seed task's largest initial offsets,
 # so a 2000 ft or 180 deg step is flown like the largest offsets trained on. The absolute
@@ -66,8 +69,12 @@ class C172Progress:
     def __call__(
         self, previous: np.ndarray, current: np.ndarray, infos: dict[str, Any]
     ) -> np.ndarray:
-        altitude = (np.abs(previous[:, 9]) - np.abs(current[:, 9])) / self.altitude_ft
-        heading = (np.abs(previous[:, 10]) - np.abs(current[:, 10])) / self.heading_deg
+        altitude = (
+            np.abs(previous[:, ALTITUDE_ERROR]) - np.abs(current[:, ALTITUDE_ERROR])
+        ) / self.altitude_ft
+        heading = (
+            np.abs(previous[:, HEADING_ERROR]) - np.abs(current[:, HEADING_ERROR])
+        ) / self.heading_deg
         progress = np.minimum(altitude, self.altitude_cap) + np.minimum(heading, self.heading_cap)
         changed = info_flags(infos, "target_changed", len(progress))
         return np.where(changed, 0.0, progress)

@@ -18,14 +18,19 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from bridge.cli import add_bus_arguments, open_bus_session, stop_on_signals
-from bridge.health import add_service_name_argument
+from bridge.options import (
+    add_bus_arguments,
+    add_service_name_argument,
+    open_bus_session,
+    stop_on_signals,
+)
 from bridge.protocol import ServiceKeys
 from recordings.inspect import Inspection, RecoverReport, inspect_recording, recover
 from recordings.plot import plot_recording
 from recordings.reader import RecordingError
 from recordings.recorder import Recorder, RecorderConfig, RecorderStats, stop_line
 from recordings.replay import ReplayConfig, replay
+from skybridge.console import error, failed
 
 
 def _signalled() -> threading.Event:
@@ -33,11 +38,6 @@ def _signalled() -> threading.Event:
     stop = threading.Event()
     stop_on_signals(stop)
     return stop
-
-
-def _error(console: Console, message: object) -> int:
-    console.print(f"[red]error:[/red] {message}", highlight=False, soft_wrap=True)
-    return 2
 
 
 def _file_command(
@@ -151,16 +151,17 @@ def run_record(args: argparse.Namespace) -> int:
             raise ValueError(f"--duration must be positive, got {args.duration}")
         session = open_bus_session(args)
     except ValueError as exc:
-        return _error(console, exc)
+        return error(console, exc)
     stop = _signalled()
     recorder = Recorder(session, path, config)
     try:
         recorder.start()
     except OSError as exc:
         session.close()
-        return _error(console, f"{path}: {exc.strerror or exc}")
+        return error(console, f"{path}: {exc.strerror or exc}")
     token = session.liveliness().declare_token(service.token)
     started = time.monotonic()
+    problem = None
     try:
         console.print(f"recording {', '.join(config.expressions)} into {path}; Ctrl-C stops")
         with Live(console=console, transient=True, auto_refresh=False) as live:
@@ -171,13 +172,21 @@ def run_record(args: argparse.Namespace) -> int:
                     break
                 if args.stop_with_parent and os.getppid() != parent:
                     break
+                # A recorder that no longer records must not look healthy: its token goes.
+                if (problem := recorder.problem()) is not None:
+                    break
     finally:
         token.undeclare()
-        stats = recorder.close()
+    if problem is not None and not recorder.error:
+        # Stalled: its writer may never come back to finish the file. What it flushed is on
+        # disk, and ``inspect --recover`` salvages it.
         session.close()
+        return failed(console, f"{problem}; {path} is unfinished (--recover)")
+    stats = recorder.close()
+    session.close()
     print(stop_line(stats, recorder.paths))
     if stats.error:
-        return _error(console, f"the recorder failed: {stats.error}")
+        return failed(console, f"the recorder failed: {stats.error}")
     return 0
 
 
@@ -224,7 +233,7 @@ def run_replay(args: argparse.Namespace) -> int:
         inspect_recording(args.file)  # a bad file fails here, before the bus is touched
         session = open_bus_session(args)
     except (RecordingError, ValueError) as exc:
-        return _error(console, exc)
+        return error(console, exc)
     stop = _signalled()
     try:
         with console.status("replaying") as status:
@@ -236,7 +245,7 @@ def run_replay(args: argparse.Namespace) -> int:
                 on_message=lambda n: n % 1000 or status.update(f"replaying: {n} messages"),
             )
     except RecordingError as exc:
-        return _error(console, exc)
+        return error(console, exc)
     finally:
         session.close()
     print(
@@ -284,7 +293,7 @@ def run_inspect(args: argparse.Namespace) -> int:
             path = out
         found = inspect_recording(path)
     except (RecordingError, OSError) as exc:
-        return _error(console, exc)
+        return error(console, exc)
     if args.json:
         data = found.to_dict()
         if report is not None:
@@ -301,11 +310,24 @@ def run_inspect(args: argparse.Namespace) -> int:
 def _describe_recovery(report: RecoverReport) -> str:
     if report.finished:
         return f"{report.source} was finished; copied all {report.messages} messages"
-    lost = f"lost the last {report.bytes_lost} of {report.bytes_total} bytes ({report.reason})"
-    if report.lost_span_ns is not None:
-        start, end = report.lost_span_ns
-        lost += f": a cut chunk of messages logged over {(end - start) / 1e9:.3f} s"
-    return f"recovered {report.messages} messages into {report.output}; {lost}"
+    losses = []
+    if report.damaged_chunks:
+        spans = sum(end - start for start, end in report.damaged_chunks) / 1e9
+        losses.append(
+            f"skipped {len(report.damaged_chunks)} damaged chunks (CRC or compression) of "
+            f"messages logged over {spans:.3f} s"
+        )
+    if report.reason:
+        cut = f"lost the end of the file ({report.reason})"
+        if report.lost_span_ns is not None:
+            start, end = report.lost_span_ns
+            cut += f": a cut chunk of messages logged over {(end - start) / 1e9:.3f} s"
+        losses.append(cut)
+    lost = "; ".join(losses) or "it had no footer"
+    return (
+        f"recovered {report.messages} messages into {report.output}; {lost} "
+        f"({report.bytes_lost} of {report.bytes_total} bytes)"
+    )
 
 
 def _print_inspection(console: Console, found: Inspection) -> None:
@@ -369,6 +391,6 @@ def run_plot(args: argparse.Namespace) -> int:
     try:
         written = plot_recording(args.file, out, args.aircraft)
     except (RecordingError, OSError) as exc:
-        return _error(console, exc)
+        return error(console, exc)
     print(f"plot: {written}")
     return 0

@@ -26,9 +26,11 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from bridge.cli import stop_on_signals
-from bridge.mavlink import DIALECT, MODE_NAMES, PARAMETERS, mav, mavutil
-from sim.fdm import M_PER_FT, MPS_PER_KT
+from bridge.mavlink import MODE_NAMES, PARAMETERS
+from bridge.mavlink.dialect import DIALECT, mav, mavutil
+from bridge.options import stop_on_signals
+from sim.units import M_PER_FT, MPS_PER_KT
+from skybridge.console import error
 
 DEFAULT_CONNECT = "udpin:0.0.0.0:14550"
 GCS_SYSTEM, GCS_COMPONENT = 255, mav.MAV_COMP_ID_MISSIONPLANNER
@@ -226,13 +228,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     if not args.timeout > 0:
-        console.print("[red]error:[/red] --timeout must be > 0")
-        return 2
+        return error(console, "--timeout must be > 0")
     try:
         station = GroundStation(args.connect)
     except ValueError as exc:
-        console.print(f"[red]error:[/red] {exc}")
-        return 2
+        return error(console, exc)
     try:
         if args.once:
             return _once(station, args, console)

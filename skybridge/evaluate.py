@@ -19,14 +19,13 @@ from agent.evaluation import (
     render_table,
 )
 from agent.landing import episode_frames, evaluate_landing
-from agent.policy import BernoulliPolicy, load_policy
+from agent.policy import SHIPPED_DRONE_POLICY, BernoulliPolicy, load_policy
 from bridge.embedded import embedded_router
 from bridge.protocol import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT
 from bridge.session import open_session
 from recordings.process import RecordingFailed, recording_process, reports_recording_failure
 from sim.animation import save_gif
-
-DRONE_POLICY = Path(__file__).parent / "policies" / "drone-ppo.pt"
+from skybridge.console import error
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -94,17 +93,14 @@ def run(args: argparse.Namespace) -> int:
     if args.sim == "drone":
         return run_drone(args, console, errors)
     if args.policy is None or args.gif is not None:
-        errors.print("[red]error:[/red] the c172 needs --policy and draws no --gif")
-        return 2
+        return error(errors, "the c172 needs --policy and draws no --gif")
     args.episodes = 100 if args.episodes is None else args.episodes
     if args.episodes < 1 or args.workers < 1:
-        errors.print("[red]error:[/red] --episodes and --workers must be >= 1")
-        return 2
+        return error(errors, "--episodes and --workers must be >= 1")
     try:
         policy = load_policy(args.policy)  # fail fast, before any worker starts
     except ValueError as exc:
-        errors.print(f"[red]error:[/red] {exc}")
-        return 2
+        return error(errors, exc)
     with contextlib.ExitStack() as stack:
         router = None
         if args.record is not None:
@@ -115,8 +111,7 @@ def run(args: argparse.Namespace) -> int:
                 bus = [f"--connect={args.router}"]
                 stack.enter_context(recording_process(args.record, session, bus, DEFAULT_PREFIX))
             except (ValueError, RecordingFailed) as exc:
-                errors.print(f"[red]error:[/red] {exc}")
-                return 2
+                return error(errors, exc)
             router = args.router
         suite = evaluate_suite(
             {policy.name: PolicySpec("file", str(args.policy)), "pid": PID_BASELINE},
@@ -155,17 +150,14 @@ def emit_json(args: argparse.Namespace, report: dict) -> bool:
 def run_drone(args: argparse.Namespace, console: Console, errors: Console) -> int:
     episodes = 1000 if args.episodes is None else args.episodes
     if episodes < 1:
-        errors.print("[red]error:[/red] --episodes must be >= 1")
-        return 2
-    path = args.policy or DRONE_POLICY
+        return error(errors, "--episodes must be >= 1")
+    path = args.policy or SHIPPED_DRONE_POLICY
     try:
         policy = load_policy(path)
     except ValueError as exc:
-        errors.print(f"[red]error:[/red] {exc}")
-        return 2
+        return error(errors, exc)
     if not isinstance(policy, BernoulliPolicy) or policy.normalizer.mean.shape != (15,):
-        errors.print(f"[red]error:[/red] {path}: not a drone policy (thruster bits from 15 inputs)")
-        return 2
+        return error(errors, f"{path}: not a drone policy (thruster bits from 15 inputs)")
     report = evaluate_landing(policy, episodes, args.first_seed)
     result = {"policy": policy.name, **report.to_json()}
     if args.gif is not None:

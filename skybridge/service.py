@@ -20,6 +20,8 @@ import shlex
 
 from rich.console import Console
 
+from skybridge.console import error
+
 MODE_VARIABLE = "SKYBRIDGE_AGENT_MODE"
 MODES = ("fly", "train")
 
@@ -63,7 +65,6 @@ def run(args: argparse.Namespace) -> int:
         return 2
     chosen = getattr(args, mode)
     if chosen is None:
-        console.print(f"[red]error:[/red] mode {mode}: no --{mode} arguments given")
-        return 2
+        return error(console, f"mode {mode}: no --{mode} arguments given")
     console.print(f"agent service: {mode} ({MODE_VARIABLE}={os.environ.get(MODE_VARIABLE)})")
     return chosen.handler(chosen)

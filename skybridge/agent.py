@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from agent import eval_command, fly, service, train
+from skybridge import evaluate, fly, service, train
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -18,5 +18,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     commands = parser.add_subparsers(dest="agent_command", metavar="COMMAND", required=True)
     train.register(commands)
     fly.register(commands)
-    eval_command.register(commands)
+    evaluate.register(commands)
     service.register(commands)

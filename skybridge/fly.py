@@ -28,8 +28,8 @@ import zenoh
 from rich.console import Console
 
 from agent.policy import load_policy
-from bridge.cli import add_bus_arguments, bus_argv, open_bus_session, stop_on_signals
 from bridge.client import RemoteEnv
+from bridge.options import add_bus_arguments, bus_argv, open_bus_session, stop_on_signals
 from bridge.protocol import (
     DEFAULT_PREFIX,
     AgentKeys,
@@ -41,10 +41,12 @@ from bridge.protocol import (
     States,
     decode,
     encode,
+    payload_bytes,
 )
 from recordings.process import add_record_argument, recording_process, reports_recording_failure
 from sim.c172 import observation_from_telemetry
-from sim.flight import Policy
+from sim.flight import ALTITUDE_ERROR, HEADING_ERROR, Policy
+from skybridge.console import error
 
 STATUS_HZ = 5.0
 # (obs, action, reward, terminated, truncated, info) of one step: FlightLog.record fits.
@@ -90,7 +92,7 @@ class Autopilot:
 
     def _on_target(self, sample: zenoh.Sample) -> None:
         try:
-            self.targets.put(decode(sample.payload.to_bytes(), AgentTarget))
+            self.targets.put(decode(payload_bytes(sample.payload), AgentTarget))
         except ProtocolError:
             self.rejected_targets += 1
 
@@ -147,24 +149,37 @@ class Autopilot:
                 self.stop.wait(delay)
         return flown
 
+    @staticmethod
+    def _flight_inputs(state: State) -> tuple[np.ndarray, dict[str, float]]:
+        """The policy's observation and the target from a state's telemetry; ``KeyError`` or
+        ``ValueError`` if it lacks a field or holds a value no aircraft has."""
+        obs = observation_from_telemetry(state.telemetry)
+        if not np.isfinite(obs).all():
+            raise ValueError("a non-finite observation")
+        info = {
+            "target_heading_deg": float(state.telemetry["target_heading_deg"]),
+            "target_altitude_ft": float(state.telemetry["target_altitude_ft"]),
+        }
+        return obs, info
+
     def fly_realtime(self, duration_s: float | None) -> int:
         """Follow the free-running instance for ``duration_s`` wall seconds (``None``: until
         :attr:`stop`), answering each state with a control. Returns the controls sent."""
         keys = self.env.bus.keys(self.bridge)
-        states: queue.Queue[State] = queue.Queue(maxsize=1)
+        states: queue.Queue[tuple[State, np.ndarray, dict[str, float]]] = queue.Queue(maxsize=1)
 
         def latest(sample: zenoh.Sample) -> None:
             try:
-                message = decode(sample.payload.to_bytes(), States)
-            except ProtocolError:
-                self.rejected_states += 1
+                message = decode(payload_bytes(sample.payload), States)
+                mine = [s for s in message.states if s.instance == self.instance]
+                flown = [(s, *self._flight_inputs(s)) for s in mine]
+            except (ProtocolError, KeyError, TypeError, ValueError):
+                self.rejected_states += 1  # a callback must never raise: counted, dropped
                 return
-            for state in message.states:
-                if state.instance != self.instance:
-                    continue
+            for item in flown:
                 with contextlib.suppress(queue.Empty):
                     states.get_nowait()  # only the newest state matters
-                states.put_nowait(state)
+                states.put_nowait(item)
 
         subscriber = self.session.declare_subscriber(keys.verb("state"), latest)
         control = self.session.declare_publisher(keys.instance_verb(self.instance, "ctrl"))
@@ -174,20 +189,15 @@ class Autopilot:
             while not self.stop.is_set() and (deadline is None or time.monotonic() < deadline):
                 retargeted = self._apply_targets() or retargeted
                 try:
-                    state = states.get(timeout=0.2)
+                    state, obs, info = states.get(timeout=0.2)
                 except queue.Empty:
                     continue
                 if state.episode != self.episode and hasattr(self.policy, "reset"):
                     self.policy.reset()  # the bridge started a new episode
                 self.episode, self.step = state.episode, state.step
-                obs = observation_from_telemetry(state.telemetry)
                 action = self.policy.act(obs)
                 control.put(encode(Control(action=[float(a) for a in action])))
                 sent += 1
-                info = {
-                    "target_heading_deg": state.telemetry["target_heading_deg"],
-                    "target_altitude_ft": state.telemetry["target_altitude_ft"],
-                }
                 mode = "paused" if state.paused else "autopilot"
                 self._publish_status(obs, info, mode, force=retargeted)
                 retargeted = False
@@ -218,8 +228,8 @@ class Autopilot:
             stamp_ns=time.time_ns(),
             target_heading_deg=float(info.get("target_heading_deg", 0.0)),
             target_altitude_ft=float(info.get("target_altitude_ft", 0.0)),
-            altitude_error_ft=float(obs[9]),
-            heading_error_deg=float(obs[10]),
+            altitude_error_ft=float(obs[ALTITUDE_ERROR]),
+            heading_error_deg=float(obs[HEADING_ERROR]),
             in_band=bool(info.get("in_band", False)),
         )
         self._status.put(encode(status))
@@ -260,14 +270,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     if args.pace < 0 or (args.duration is not None and args.duration <= 0):
-        console.print("[red]error:[/red] --pace must be >= 0 and --duration > 0")
-        return 2
+        return error(console, "--pace must be >= 0 and --duration > 0")
     try:
         policy = load_policy(args.policy)
         session = open_bus_session(args)
     except ValueError as exc:
-        console.print(f"[red]error:[/red] {exc}")
-        return 2
+        return error(console, exc)
     with contextlib.ExitStack() as stack:
         stack.callback(session.close)
         try:
@@ -278,8 +286,7 @@ def run(args: argparse.Namespace) -> int:
                 session, policy, args.bridge, args.instance, args.name, args.prefix
             )
         except (ValueError, RuntimeError) as exc:
-            console.print(f"[red]error:[/red] {exc}")
-            return 2
+            return error(console, exc)
         stack.callback(autopilot.close)
         stack.callback(stop_on_signals(autopilot.stop))
         console.print(

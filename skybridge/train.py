@@ -47,14 +47,14 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from agent import maddpg
+from agent.agent_sims import AGENT_SIMS, parse_agent_sim
 from agent.governor import GovernedVectorEnv
 from agent.plots import plot_training
 from agent.residual import ResidualVectorEnv
-from agent.sims import AGENT_SIMS, parse_agent_sim
 from agent.trainer import ALGORITHMS, Trainer, load_checkpoint, make_config
-from bridge.cli import add_bus_arguments, bus_argv, open_bus_session, stop_on_signals
 from bridge.client import RemoteVectorEnv
 from bridge.embedded import embedded_router
+from bridge.options import add_bus_arguments, bus_argv, open_bus_session, stop_on_signals
 from bridge.protocol import DEFAULT_ROUTER_ENDPOINT, AgentKeys, TrainingMetrics, encode
 from recordings.process import (
     RecordingFailed,
@@ -63,6 +63,7 @@ from recordings.process import (
     reports_recording_failure,
 )
 from sim import swarm
+from skybridge.console import error
 
 CHECKPOINT_NAME = "checkpoint.pt"
 POLICY_NAME = "policy.pt"
@@ -100,7 +101,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--steps",
         type=int,
         default=None,
-        help="total environment steps (default 1e6; drone: per algorithm, agent.sims.DRONE_STEPS)",
+        help="total environment steps (default 1e6; drone: per algorithm, "
+        "agent.agent_sims.DRONE_STEPS)",
     )
     parser.add_argument(
         "--num-envs",
@@ -245,11 +247,9 @@ def build(
 def run(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     if args.resume and args.run_dir is None:
-        console.print("[red]error:[/red] --resume needs --run-dir")
-        return 2
+        return error(console, "--resume needs --run-dir")
     if (args.steps is not None and args.steps < 1) or args.checkpoint_every < 1:
-        console.print("[red]error:[/red] --steps and --checkpoint-every must be >= 1")
-        return 2
+        return error(console, "--steps and --checkpoint-every must be >= 1")
     args.run_dir = args.run_dir or Path("runs") / time.strftime(f"train-{args.algo}-%Y%m%d-%H%M%S")
     torch.set_num_threads(1)  # small networks: threads only contend with the sims
 
@@ -273,8 +273,7 @@ def run(args: argparse.Namespace) -> int:
                 recording_process(args.record, session, bus_argv(args), args.prefix)
             )
         except (ValueError, RecordingFailed) as exc:
-            console.print(f"[red]error:[/red] {exc}")
-            return 2
+            return error(console, exc)
         keys = AgentKeys(args.name, args.prefix)
         token = session.liveliness().declare_token(keys.base)
         stack.callback(token.undeclare)

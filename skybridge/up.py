@@ -5,7 +5,7 @@ the router there is joined instead), a lockstep C172 bridge, the MCAP recorder (
 message into ``DIR/flight.mcap``), the MAVLink adapter (every aircraft as a MAVLink 2 vehicle
 on ``--mavlink-out``, where QGroundControl listens), the X-Plane Connect adapter (UDP
 ``--xpc-port``), and the autopilot: the shipped policy flying the scripted mission
-(``agent/mission.py``: a 90 deg turn at 30 s, a 300 ft climb at 80 s, back to the start's
+(``skybridge/mission.py``: a 90 deg turn at 30 s, a 300 ft climb at 80 s, back to the start's
 heading and altitude at 160 s), each target put on its bus key as a ground station would. A
 live table shows every service and what it has done.
 
@@ -39,15 +39,16 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from agent.fly import Autopilot
-from agent.mission import SHIPPED_POLICY, MissionFlight
-from agent.policy import load_policy
-from bridge.cli import stop_on_signals
+from agent.policy import SHIPPED_C172_POLICY, load_policy
 from bridge.embedded import embedded_router, hosted_bridge
 from bridge.mavlink import DEFAULT_OUT, MavlinkAdapter
+from bridge.options import stop_on_signals
 from bridge.protocol import DEFAULT_ROUTER_ENDPOINT
 from bridge.xpc import DEFAULT_PORT, XpcServer
 from recordings.recorder import recording
+from skybridge.console import error
+from skybridge.fly import Autopilot
+from skybridge.mission import MissionFlight
 
 SERVICES = ("router", "bridge", "autopilot", "recorder", "mavlink", "xpc")  # the table's rows
 SIM = "c172:hold"
@@ -185,7 +186,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--policy",
         type=Path,
-        default=SHIPPED_POLICY,
+        default=SHIPPED_C172_POLICY,
         help="policy file (default: the shipped agent/policies/c172.pt)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the flight (default 0)")
@@ -240,13 +241,11 @@ def run(args: argparse.Namespace) -> int:
     console, errors = Console(), Console(stderr=True)
     problem = check_arguments(args)
     if problem is not None:
-        errors.print(f"[red]error:[/red] {problem}")
-        return 2
+        return error(errors, problem)
     try:
         policy = load_policy(args.policy)
     except ValueError as exc:
-        errors.print(f"[red]error:[/red] {exc}")
-        return 2
+        return error(errors, exc)
     out = args.out or Path("runs") / time.strftime("up-%Y%m%d-%H%M%S")
     pace = "as fast as possible" if args.speed == 0 else f"{args.speed:g}x real time"
     board = StatusBoard(f"skybridge up: {policy.name} flies the mission, {pace}", console)
@@ -262,8 +261,7 @@ def run(args: argparse.Namespace) -> int:
             stopped_by = "signal" if signalled.is_set() else "end of flight"
             console.print(f"stopping everything in order ({stopped_by})")
     except StartFailed as exc:
-        errors.print(f"[red]error:[/red] {exc}")
-        return 2
+        return error(errors, exc)
     finally:
         restore_signals()
     wall_s = time.monotonic() - started

@@ -1,7 +1,7 @@
 """The scripted mission that ``skybridge up`` flies: new targets at set times, as a ground
 station would put them.
 
-:class:`MissionFlight` flies it with an :class:`agent.fly.Autopilot` on a lockstep bridge: at
+:class:`MissionFlight` flies it with an :class:`skybridge.fly.Autopilot` on a lockstep bridge: at
 each waypoint's simulated time it puts the waypoint's ``AgentTarget`` on the autopilot's
 ``target`` key (the autopilot forwards it to the bridge, so the bridge's telemetry and events
 follow it), keeps the :class:`sim.flight.FlightLog` of the episode flying (only that one: a
@@ -18,12 +18,10 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from agent.fly import Autopilot
 from bridge.protocol import AgentTarget, encode
 from sim.flight import FlightLog, summarize
 from sim.plot import plot_flight
-
-SHIPPED_POLICY = Path(__file__).parent / "policies" / "c172.pt"
+from skybridge.fly import Autopilot
 
 
 @dataclass(frozen=True)
