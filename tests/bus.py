@@ -16,6 +16,7 @@ import zenoh
 from bridge.mavlink import MavlinkAdapter
 from bridge.protocol import Keys, State, States, decode
 from bridge.session import open_session
+from bridge.xpc import XpcServer
 
 
 def free_endpoint() -> str:
@@ -82,16 +83,35 @@ def sigterm_once_written(command: list[str], path, timeout: float = 60.0) -> tup
 
 
 @contextlib.contextmanager
+def served(service, run: Callable[[], None]) -> Iterator[threading.Thread]:
+    """``run`` (a service's loop) in a thread for the block; then ``service.stop`` is set and
+    the service closed."""
+    thread = threading.Thread(target=run)
+    thread.start()
+    try:
+        yield thread
+    finally:
+        service.stop.set()
+        thread.join(10.0)
+        service.close()
+
+
+@contextlib.contextmanager
 def serving_mavlink(
     session: zenoh.Session, out: str, signing_key: bytes | None = None
 ) -> Iterator[MavlinkAdapter]:
     """A MAVLink adapter on ``session`` sending to ``out``, serving in a thread for the block."""
     adapter = MavlinkAdapter(session, out, signing_key)
-    serving = threading.Thread(target=adapter.run)
-    serving.start()
-    try:
+    with served(adapter, adapter.run):
         yield adapter
-    finally:
-        adapter.stop.set()
-        serving.join(10.0)
-        adapter.close()
+
+
+@contextlib.contextmanager
+def serving_xpc(
+    session: zenoh.Session, bridge: str, **options
+) -> Iterator[tuple[XpcServer, threading.Thread]]:
+    """An XPC adapter for ``bridge`` on ``session`` (a free UDP port unless ``options`` say),
+    serving in a thread for the block: the server and its thread."""
+    server = XpcServer(session, bridge, **{"port": 0, **options})
+    with served(server, server.serve) as thread:
+        yield server, thread

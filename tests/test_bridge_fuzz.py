@@ -18,7 +18,6 @@ import contextlib
 import json
 import socket
 import struct
-import threading
 import time
 import zlib
 from collections.abc import Iterator
@@ -45,7 +44,7 @@ from bridge.server import Bridge
 from bridge.session import open_session
 from bridge.sims import SIMS
 from bridge.xpc import XpcServer
-from tests.bus import serving_mavlink, wait_until
+from tests.bus import serving_mavlink, serving_xpc, wait_until
 
 SEED = 20261214
 PER_ENDPOINT = 10_000
@@ -421,12 +420,7 @@ def test_malformed_xpc_datagrams_are_counted_and_change_nothing(fuzzed, router_e
     with contextlib.ExitStack() as stack:
         session = open_session(connect=[router_endpoint])
         stack.callback(session.close)
-        server = XpcServer(session, "fuzz", port=0)
-        stack.callback(server.close)
-        serving = threading.Thread(target=server.serve)
-        serving.start()
-        stack.callback(serving.join, 5.0)
-        stack.callback(server.stop.set)
+        server, serving = stack.enter_context(serving_xpc(session, "fuzz"))
         label = f"{PER_ENDPOINT} malformed datagrams on XPC udp {server.address}, seed {seed}"
         before, counts = bridge_state(bridge, client), dict(server.counts)
         expected = {"malformed": 0, "rejected": 0}

@@ -13,8 +13,8 @@ before and after are printed (``pytest -s``); docs/security.md quotes them.
 
 from __future__ import annotations
 
-import contextlib
 import json
+import socket
 import threading
 import time
 import zlib
@@ -41,11 +41,10 @@ from bridge.protocol import (
     encode,
 )
 from bridge.session import open_session
-from bridge.xpc import XpcServer
 from recordings.recorder import Recorder
 from sim.c172 import C172Env
 from skybridge.fly import Autopilot
-from tests.bus import serving_mavlink, wait_until
+from tests.bus import serving_mavlink, serving_xpc, wait_until
 from tests.test_mavlink import free_udp_port, ground_station, receive
 from tests.test_recordings import payloads
 
@@ -317,17 +316,15 @@ def test_the_autopilot_counts_bad_targets_and_states_and_flies_on(hosted, router
 
 def test_the_xpc_adapter_counts_bad_events_and_serves_on(lockstep):
     session, _ = lockstep
-    server = XpcServer(session, BRIDGE, port=0)
-    serving = threading.Thread(target=server.serve)
     before = rss_mib()
-    with contextlib.ExitStack() as stack:
-        stack.callback(server.close)
-        serving.start()
-        stack.callback(serving.join, 5.0)
-        stack.callback(server.stop.set)
+    with serving_xpc(session, BRIDGE) as (server, _):
         sent, invalid = feed(session, [(KEYS.instance_verb(0, "event"), Event)], "xpc")
         assert wait_until(lambda: server.counts["bad_events"] == invalid, timeout=60)
         time.sleep(0.2)
         assert server.counts["bad_events"] == invalid  # and no more: the valid ones were used
-        assert serving.is_alive()
+        client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        client.settimeout(5.0)
+        client.sendto(b"GETP\0\0", server.address)  # still serving: a position comes back
+        assert client.recvfrom(100)[0][:4] == b"POSI"
+        client.close()
     report("xpc adapter", sent, invalid, server.counts["bad_events"], (before, rss_mib()))

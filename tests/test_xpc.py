@@ -8,7 +8,6 @@ from __future__ import annotations
 import contextlib
 import socket
 import struct
-import threading
 import time
 
 import pytest
@@ -17,10 +16,9 @@ from hypothesis import strategies as st
 
 from bridge.client import RemoteEnv
 from bridge.session import open_session
-from bridge.xpc import XpcServer
 from sim.units import M_PER_FT as FT
 from skybridge.cli import main
-from tests.bus import wait_until
+from tests.bus import serving_xpc, wait_until
 
 NO_CHANGE = -998.0
 
@@ -103,12 +101,7 @@ def serving(router_endpoint, hosted, getp_size: int = 34):
     with contextlib.ExitStack() as stack:
         session = open_session(connect=[router_endpoint])
         stack.callback(session.close)
-        server = XpcServer(session, "xpc", port=0, getp_size=getp_size)
-        stack.callback(server.close)
-        thread = threading.Thread(target=server.serve)
-        thread.start()
-        stack.callback(thread.join, 5.0)
-        stack.callback(server.stop.set)
+        server, thread = stack.enter_context(serving_xpc(session, "xpc", getp_size=getp_size))
         client = XpcClient(server.address[1])
         stack.callback(client.close)
         probes = [RemoteEnv("c172", "xpc", i, connect=[router_endpoint]) for i in (0, 1)]
@@ -230,12 +223,7 @@ def test_posi_sentinels_keep_their_values_before_any_conversion(router_endpoint,
     with contextlib.ExitStack() as stack:
         session = open_session(connect=[router_endpoint])
         stack.callback(session.close)
-        server = XpcServer(session, "xpc-lockstep", port=0)
-        stack.callback(server.close)
-        thread = threading.Thread(target=server.serve)
-        thread.start()
-        stack.callback(thread.join, 5.0)
-        stack.callback(server.stop.set)
+        server, _ = stack.enter_context(serving_xpc(session, "xpc-lockstep"))
         client = XpcClient(server.address[1])
         stack.callback(client.close)
         probe = RemoteEnv("c172", "xpc-lockstep", 0, connect=[router_endpoint])
