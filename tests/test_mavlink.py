@@ -375,6 +375,7 @@ def test_monitor_once_json_reports_the_vehicle(router_endpoint, hosted):
     [
         ["mavlink", "--signing-key", "/nonexistent/key"],
         ["mavlink", "--out", "nosuchkind:1"],
+        ["mavlink", "--out", "flight.tlog"],  # pymavlink would read it as a log
         ["monitor", "--connect", "nosuchkind:1", "--once"],
         ["monitor", "--once", "--timeout", "-1"],
     ],

@@ -25,6 +25,9 @@ from bridge.mavlink.udpin import GroundStations
 DEFAULT_OUT = "udpout:127.0.0.1:14550"
 UNSIGNED_ALLOWED = frozenset({mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_RADIO_STATUS})
 LISTEN_KINDS = ("udpin", "udp")  # pymavlink's notations of a UDP port that waits for a GCS
+# Every other link pymavlink opens; a serial device is a path under /dev/. Anything else it
+# would take for a log file to read, which is no link to a ground station.
+LINK_KINDS = (*LISTEN_KINDS, "udpout", "udpbcast", "tcp", "tcpin")
 LOGGED_MAX = 100  # what is logged once each: bounded, as a peer can make up bridge names
 SIGNATURE_LEN = 6
 
@@ -74,6 +77,11 @@ class Link:
 
     def __init__(self, out: str = DEFAULT_OUT, signing_key: bytes | None = None) -> None:
         kind, _, address = out.partition(":")
+        if kind not in LINK_KINDS and not out.startswith("/dev/"):
+            raise ValueError(
+                f"MAVLink connection {out!r} is not a link: give udpout:HOST:PORT, "
+                "udpin:HOST:PORT, udpbcast:, tcp:, tcpin: or a serial device /dev/..."
+            )
         try:
             if kind in LISTEN_KINDS:
                 self.conn = GroundStations(address, source_system=1, source_component=1)
