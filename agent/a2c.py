@@ -69,6 +69,13 @@ class A2C:
         )
         self.optimizer.zero_grad()
         loss.backward()
+        # Each network's share of the clipped norm: the diagnosis of docs/agent.md ("A2C").
+        actor_norm = torch.linalg.vector_norm(
+            torch.stack([p.grad.norm() for p in self.model.actor.parameters()])
+        )
+        critic_norm = torch.linalg.vector_norm(
+            torch.stack([p.grad.norm() for p in self.model.critic.parameters()])
+        )
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), config.max_grad_norm)
         self.optimizer.step()
         return {
@@ -77,4 +84,6 @@ class A2C:
             "entropy": entropy_mean.item(),
             "smoothness": smoothness.item(),
             "grad_norm": grad_norm.item(),
+            "actor_grad_norm": actor_norm.item(),
+            "critic_grad_norm": critic_norm.item(),
         }

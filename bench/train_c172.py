@@ -103,12 +103,19 @@ class Clock:
         self.paused += time.perf_counter() - t
 
 
-def check(run: Run, clock: Clock, steps: int, save: Callable[[Path], Path]) -> bool:
-    """Fly the criterion with the current policy; True once it is met."""
+def check(
+    run: Run, clock: Clock, steps: int, save: Callable[[Path], Path], workers: int = 2
+) -> bool:
+    """Fly the criterion with the current policy (in ``workers`` processes); True once it is
+    met."""
     with clock.pause():
         path = save(run.folder / f"{run.name}-{steps}")
         figures = evaluate(
-            PolicySpec("file", str(path)), SCENARIOS["S1"], CRITERION_SEEDS, loader=load_any
+            PolicySpec("file", str(path)),
+            SCENARIOS["S1"],
+            CRITERION_SEEDS,
+            workers=workers,
+            loader=load_any,
         ).figures
     run.checks.append((steps, figures.crashes, figures.in_band_pct))
     met = figures.crashes == 0 and figures.in_band_pct >= CRITERION_IN_BAND_PCT
@@ -149,6 +156,7 @@ def train_ours(run: Run, algo: str, envs: gym.vector.VectorEnv, args: argparse.N
                 clock,
                 record["global_step"],
                 lambda p: trainer.save_policy(p.with_suffix(".pt")),
+                args.eval_workers,
             )
 
     trainer.train(args.budget, on_update, should_stop=lambda: done)
@@ -182,7 +190,7 @@ def train_sb3(run: Run, algo: str, args: argparse.Namespace) -> Path:
                 model.save(path.with_suffix(".zip"))
                 return path.with_suffix(".zip")
 
-            return not check(run, clock, self.num_timesteps, save)
+            return not check(run, clock, self.num_timesteps, save, args.eval_workers)
 
     model.learn(args.budget, callback=Criterion())
     run.train_s, run.steps = clock.elapsed(), model.num_timesteps
@@ -219,6 +227,9 @@ def main() -> None:
     parser.add_argument("--check-every", type=int, default=50_000)
     parser.add_argument("--final-episodes", type=int, default=10, help="per scenario")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--eval-workers", type=int, default=2, help="processes for each criterion check"
+    )
     parser.add_argument(
         "--num-envs", type=int, default=16, help="envs per run (an even number: two bridges)"
     )

@@ -177,13 +177,13 @@ def run_record(args: argparse.Namespace) -> int:
                     break
     finally:
         token.undeclare()
-    if problem is not None and not recorder.error:
-        # Stalled: its writer may never come back to finish the file. What it flushed is on
+        # A stalled writer may never come back to finish the file: what it flushed is on
         # disk, and ``inspect --recover`` salvages it.
+        stalled = problem is not None and not recorder.error
+        stats = None if stalled else recorder.close()
         session.close()
+    if stats is None:
         return failed(console, f"{problem}; {path} is unfinished (--recover)")
-    stats = recorder.close()
-    session.close()
     print(stop_line(stats, recorder.paths))
     if stats.error:
         return failed(console, f"the recorder failed: {stats.error}")

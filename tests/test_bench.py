@@ -1,5 +1,6 @@
 """The bench scripts run (in short form); their figures are read by people, not asserted."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -92,3 +93,25 @@ def test_soak_bench_steps_every_client_and_samples_every_process():
     for name in ("bridge soak-0", "bridge soak-1", "client soak-0", "client soak-1"):
         assert name in out
     assert "largest RSS growth after warm-up (peak / warm)" in out
+
+
+def test_seed_sweep_bench_trains_checks_and_writes_its_figures(tmp_path):
+    out = bench(
+        "seed_sweep.py", "--seeds", "1", "--learners", "ours-a2c", "--a2c-budget", "2048",
+        "--check-every", "2048", "--workers", "1", "--out", str(tmp_path),
+    )  # fmt: skip
+    assert "ours-a2c" in out
+    assert (tmp_path / "curves.png").stat().st_size > 0
+    report = json.loads((tmp_path / "sweep.json").read_text())
+    (run,) = report["runs"]
+    assert run["checks"][0][0] == 2048  # one criterion check at the budget
+    assert report["summaries"][0]["seeds"] == 1
+
+
+def test_malformed_memory_bench_samples_the_bridge_it_attacks():
+    out = bench(
+        "malformed_memory.py", "--rounds", "1", "--per-round", "300", "--big-every", "100",
+        "--big-mb", "2", "--router", free_endpoint(),
+    )  # fmt: skip
+    assert "round 1" in out
+    assert "Python heap" in out
