@@ -27,6 +27,7 @@ from bridge.protocol import (
 )
 from bridge.session import open_session
 
+# Error codes that mean "your input was wrong": raised as ValueError, like the local env does.
 _INPUT_ERRORS = frozenset(
     {
         "too_large",

@@ -52,7 +52,6 @@ from bridge.protocol import (
 )
 
 
-# Error codes that mean "your input was wrong": raised as ValueError, like the local env does.
 def box(spec: SpaceSpec) -> gym.spaces.Box:
     """The Gymnasium space a :class:`SpaceSpec` describes."""
     dtype = np.dtype(spec.dtype)

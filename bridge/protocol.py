@@ -64,8 +64,8 @@ Count = Annotated[int, Meta(ge=0, le=(1 << 63) - 1)]  # steps, episodes, nanosec
 # An integer a double holds exactly: a 400-digit literal is refused here, not deep in a sim.
 Integer = Annotated[int, Meta(ge=-(1 << 53), le=1 << 53)]
 Number = bool | Integer | Finite
-# A telemetry value (and a sim's reset option): a number, a string, or a list of numbers (or of
-# lists of numbers, the swarm's positions). Typed to the last level, nothing nests deeper.
+# A telemetry value: a number, a string, or a list of numbers (or of lists of numbers, the
+# swarm's positions). Typed to the last level, nothing nests deeper.
 TelemetryValue = Number | str | None | list[Number | list[Number]]
 Telemetry = dict[str, TelemetryValue]
 OptionValue = Number | str | None | list[Number | str]

@@ -230,7 +230,9 @@ class Recorder:
         self._dropped = 0
         self._drop_lock = threading.Lock()
         self._failed = False
-        self._last_sample = self._progress = time.monotonic()  # last sample in, last written
+        self._last_sample = time.monotonic()
+        # What problem() last saw written, and when: the writer's progress, watched from outside.
+        self._watched = (0, time.monotonic())
         self._refused_keys: set[str] = set()
         self._closed = False  # the writer has finished: later samples count as dropped
         self.error = ""
@@ -390,7 +392,6 @@ class Recorder:
         publish_time = getattr(message, "stamp_ns", log_time)
         self._add(channel, log_time, payload, publish_time)
         self._written += 1
-        self._progress = time.monotonic()
         if message is not None and self.config.foxglove:
             try:
                 derived = self._deriver.derive(key, message)
@@ -410,11 +411,15 @@ class Recorder:
     def problem(self) -> str | None:
         """Why this recorder no longer records, or ``None`` while it does: the writer failed
         (the file cannot be written), or it has written nothing for :data:`STALL_S` while
-        samples wait."""
+        samples wait. Call it now and then (the record command does every second): it times
+        the writer's progress between calls, which costs the writer nothing."""
         if self._failed:
             return f"the writer failed: {self.error}"
+        now = time.monotonic()
+        if self._written != self._watched[0]:
+            self._watched = (self._written, now)
         waiting = self._queue.qsize()
-        stalled_s = time.monotonic() - self._progress
+        stalled_s = now - self._watched[1]
         if waiting and stalled_s >= STALL_S:
             return (
                 f"the writer is stalled: {waiting} samples waiting, none written for "
