@@ -35,6 +35,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from torch.nn.utils import clip_grad_norm_, clip_grads_with_norm_, get_total_norm
 
 from agent.networks import ActorCritic
 from agent.onpolicy import OnPolicyConfig, Rollout, smoothness_penalty
@@ -42,9 +43,14 @@ from agent.onpolicy import OnPolicyConfig, Rollout, smoothness_penalty
 
 @dataclass(frozen=True)
 class A2CConfig(OnPolicyConfig):
-    """A2C's settings; the shared ones are documented on :class:`OnPolicyConfig`."""
+    """A2C's settings; the shared ones are documented on :class:`OnPolicyConfig`.
+
+    ``clip_each_network`` clips the actor's and the critic's gradients to ``max_grad_norm``
+    each instead of together: with one joint clip the critic's gradient, which grows with the
+    returns, sets the norm and cuts the actor's step (docs/agent.md, "A2C")."""
 
     normalize_advantage: bool = True
+    clip_each_network: bool = False
 
 
 class A2C:
@@ -69,14 +75,16 @@ class A2C:
         )
         self.optimizer.zero_grad()
         loss.backward()
-        # Each network's share of the clipped norm: the diagnosis of docs/agent.md ("A2C").
-        actor_norm = torch.linalg.vector_norm(
-            torch.stack([p.grad.norm() for p in self.model.actor.parameters()])
-        )
-        critic_norm = torch.linalg.vector_norm(
-            torch.stack([p.grad.norm() for p in self.model.critic.parameters()])
-        )
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), config.max_grad_norm)
+        # Each network's norm before any clip: the diagnosis of docs/agent.md ("A2C").
+        actor, critic = list(self.model.actor.parameters()), list(self.model.critic.parameters())
+        actor_norm = get_total_norm([p.grad for p in actor])
+        critic_norm = get_total_norm([p.grad for p in critic])
+        if config.clip_each_network:
+            clip_grads_with_norm_(actor, config.max_grad_norm, actor_norm)
+            clip_grads_with_norm_(critic, config.max_grad_norm, critic_norm)
+            grad_norm = torch.hypot(actor_norm, critic_norm)
+        else:
+            grad_norm = clip_grad_norm_(self.model.parameters(), config.max_grad_norm)
         self.optimizer.step()
         return {
             "policy_loss": policy_loss.item(),

@@ -184,6 +184,13 @@ DRONE_SETTINGS: dict[str, dict[str, Any]] = {
     "reinforce": {**_DRONE_COMMON, "num_envs": 32, "learning_rate": 1e-3},
 }
 
+C172_A2C_SETTINGS: dict[str, Any] = {
+    "learning_rate": 1e-3,
+    "clip_each_network": True,
+    "scale_returns": True,
+    "network": {"state_dependent_std": False},
+}
+
 # Each drone algorithm's training budget (`make drone-policies`, bench/drone.py).
 DRONE_STEPS = {"reinforce": 8_000_000, "ac": 7_000_000, "gae": 8_000_000, "ppo": 3_000_000}
 
@@ -196,9 +203,10 @@ AGENT_SIMS: dict[str, AgentSim] = {
         magnitudes=C172_MAGNITUDES,
         shaping=C172Shaping(c172_progress),
         governor=GovernorConfig(),
-        # A2C's default 7e-4 held the seed task at 93.7 % in band after 600 k steps; 1e-3
-        # reached the criterion at 450 k (bench/train_c172.py, seed 0; docs/agent.md).
-        settings={"a2c": {"learning_rate": 1e-3}},
+        # A2C: each network clipped apart, the shaped return scaled and one std per action
+        # (docs/agent.md, "A2C": without them the critic's growing error set the clipped norm
+        # and most seeds never learned); 1e-3 instead of the default 7e-4 learning rate.
+        settings={"a2c": C172_A2C_SETTINGS},
     ),
     "c172-residual": AgentSim(
         name="c172-residual",

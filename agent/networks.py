@@ -4,10 +4,13 @@ controls, or independent Bernoullis for on/off ones) and a value critic.
 The actor follows seed 002's design (a mean head and a standard-deviation head), with one
 independent Gaussian per action instead of one shared by all four: the standard deviation is
 state-dependent, ``softplus(head(x)) + min_std``, so the policy can be sure in steady flight
-and explore after a target change. Sampled actions are *not* squashed: the env clips them to
-[-1, 1] and the unclipped sample is what the log-probability is taken of (the 37 PPO details,
-continuous-action detail 5). Actor and critic are separate Tanh MLPs, orthogonally
-initialised (hidden sqrt(2), mean head 0.01, value head 1), as SB3 and CleanRL do.
+and explore after a target change, or (``state_dependent_std=False``) one learned parameter per
+action, ``softplus(p) + min_std``, which A2C's single unclipped step cannot shrink in one
+region of the state space while the rest still explores (docs/agent.md, "A2C"). Sampled actions
+are *not* squashed: the env clips them to [-1, 1] and the unclipped sample is what the
+log-probability is taken of (the 37 PPO details, continuous-action detail 5). Actor and critic
+are separate Tanh MLPs, orthogonally initialised (hidden sqrt(2), mean head 0.01, value head
+1), as SB3 and CleanRL do.
 
 The forward passes call ``torch.nn.functional`` on the layers' parameters instead of calling
 the layers: on networks this small, ``nn.Module.__call__``'s per-call bookkeeping costs more
@@ -35,13 +38,15 @@ from torch.nn import functional as F
 @dataclass(frozen=True)
 class NetworkConfig:
     """Sizes of the actor and critic MLPs, the actor's distribution (``"gaussian"`` or
-    ``"bernoulli"``, see :data:`ACTORS`) and the range of a Gaussian actor's standard
-    deviation."""
+    ``"bernoulli"``, see :data:`ACTORS`), the range of a Gaussian actor's standard deviation
+    and whether it is a head on the trunk (``state_dependent_std``) or one learned parameter
+    per action, as SB3's and CleanRL's ``log_std``."""
 
     hidden: tuple[int, ...] = (64, 64)
     init_std: float = 0.5
     min_std: float = 0.02
     distribution: str = "gaussian"
+    state_dependent_std: bool = True
 
     def __post_init__(self) -> None:
         if not self.hidden or any(h < 1 for h in self.hidden):
@@ -90,16 +95,21 @@ class GaussianActor(nn.Module):
         super().__init__()
         self.trunk = TanhMLP(obs_dim, config.hidden)
         self.mean = layer(config.hidden[-1], act_dim, 0.01)
-        self.std = layer(config.hidden[-1], act_dim, 0.01)
         self.min_std = config.min_std
-        # softplus(bias) + min_std = init_std at initialisation.
-        excess = config.init_std - config.min_std
-        nn.init.constant_(self.std.bias, math.log(math.expm1(excess)))
+        # softplus(raw std) + min_std = init_std at initialisation.
+        initial = math.log(math.expm1(config.init_std - config.min_std))
+        self.std: nn.Linear | None = None
+        if config.state_dependent_std:
+            self.std = layer(config.hidden[-1], act_dim, 0.01)
+            nn.init.constant_(self.std.bias, initial)
+        else:
+            self.raw_std = nn.Parameter(torch.full((act_dim,), initial))
 
     def forward(self, obs: torch.Tensor) -> Normal:
         features = self.trunk.forward(obs)
-        std = F.softplus(linear(self.std, features)) + self.min_std
-        return Normal(linear(self.mean, features), std, validate_args=False)
+        mean = linear(self.mean, features)
+        raw_std = self.raw_std.expand_as(mean) if self.std is None else linear(self.std, features)
+        return Normal(mean, F.softplus(raw_std) + self.min_std, validate_args=False)
 
     def act(self, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
         distribution = self(obs)

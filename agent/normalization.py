@@ -104,3 +104,34 @@ class RunningNormalizer:
         normalizer = cls(tuple(state["mean"].shape))
         normalizer.load_state_dict(state)
         return normalizer
+
+
+class ReturnScaler:
+    """Divides each reward by the running standard deviation of the discounted return, as
+    Gymnasium's ``NormalizeReward`` and SB3's ``VecNormalize(norm_reward=True)`` do, but on
+    the reward the learner sees (the env's plus any training-only shaping), so the shaping keeps
+    its weight against the env's reward. The critic's targets then stay near unit scale however
+    much the returns grow as the policy improves (docs/agent.md, "A2C").
+
+    The statistics travel with a checkpoint (:meth:`state_tensors`); each env's running return
+    does not: a resumed run starts fresh episodes, whose returns start at 0.
+    """
+
+    def __init__(self, num_envs: int, gamma: float, epsilon: float = 1e-8) -> None:
+        self.gamma, self.epsilon = gamma, epsilon
+        self.returns = np.zeros(num_envs, dtype=np.float64)
+        self.statistics = RunningNormalizer((1,))
+
+    def __call__(self, rewards: np.ndarray, dones: np.ndarray) -> np.ndarray:
+        """Scale one step's ``rewards`` (one per env); ``dones`` ends each env's return."""
+        self.returns = self.returns * self.gamma + rewards
+        self.statistics.update(self.returns[:, None])
+        scaled = rewards / np.sqrt(self.statistics.var[0] + self.epsilon)
+        self.returns[np.asarray(dones, dtype=bool)] = 0.0
+        return scaled.astype(np.asarray(rewards).dtype)
+
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        return self.statistics.state_tensors()
+
+    def load_state_dict(self, state: dict[str, np.ndarray | torch.Tensor]) -> None:
+        self.statistics.load_state_dict(state)

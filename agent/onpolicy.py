@@ -42,7 +42,7 @@ import numpy as np
 import torch
 
 from agent.networks import ActorCritic, NetworkConfig
-from agent.normalization import RunningNormalizer
+from agent.normalization import ReturnScaler, RunningNormalizer
 from sim.tasks import is_finite_number
 
 # How CAPS measures a change of the mean action, per action dimension (OnPolicyConfig).
@@ -64,7 +64,8 @@ class OnPolicyConfig:
     ``smoothness_norm`` measures a change: ``"squared"``, the sum of its squares (a jump
     costs, the small steady moves of a policy holding its target hardly at all), or ``"l1"``,
     the sum of its absolute values, in proportion to every move (what an evaluation's mean
-    ``|delta u|`` counts).
+    ``|delta u|`` counts). ``scale_returns`` divides the learner's reward by the running
+    standard deviation of its discounted return (:class:`agent.normalization.ReturnScaler`).
     """
 
     num_envs: int = 16
@@ -81,6 +82,7 @@ class OnPolicyConfig:
     spatial_noise: float = 0.05
     smoothness_norm: str = "squared"
     complete_episodes: bool = False
+    scale_returns: bool = False
     network: NetworkConfig = field(default_factory=NetworkConfig)
 
     def __post_init__(self) -> None:
@@ -238,7 +240,8 @@ class RolloutCollector:
 
     Holds the state that carries over between rollouts: the last observation, which envs are
     due a reset step, and each env's running episode statistics. ``shaping``, when given, adds
-    a training-only reward term; the episode statistics report the env's own return.
+    a training-only reward term, and ``return_scaler`` then scales the sum; the episode
+    statistics report the env's own return.
     """
 
     def __init__(
@@ -249,9 +252,10 @@ class RolloutCollector:
         config: OnPolicyConfig,
         seed: int,
         shaping: Shaping | None = None,
+        return_scaler: ReturnScaler | None = None,
     ) -> None:
         self.envs, self.model, self.normalizer, self.config = envs, model, normalizer, config
-        self.shaping = shaping
+        self.shaping, self.return_scaler = shaping, return_scaler
         n = envs.num_envs
         self.obs, _ = envs.reset(seed=seed)
         self.resetting = np.zeros(n, dtype=bool)
@@ -291,6 +295,8 @@ class RolloutCollector:
             shaped = (
                 reward if self.shaping is None else reward + self.shaping(self.obs, raw_obs, infos)
             )
+            if self.return_scaler is not None:
+                shaped = self.return_scaler(shaped, done)
             reward_buf[t], terminated_buf[t], done_buf[t] = shaped, terminated, done
             self._track(reward, done, terminated, infos, stats, cut)
             self.resetting = done

@@ -20,6 +20,7 @@ bit-identical results.
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -31,7 +32,7 @@ import torch
 
 from agent.a2c import A2C, A2CConfig
 from agent.networks import ActorCritic, NetworkConfig
-from agent.normalization import RunningNormalizer
+from agent.normalization import ReturnScaler, RunningNormalizer
 from agent.onpolicy import OnPolicyConfig, RolloutCollector, Shaping
 from agent.policy import save_policy
 from agent.ppo import PPO, PPOConfig
@@ -71,6 +72,20 @@ def make_config(algo: str, **overrides: Any) -> OnPolicyConfig:
     return config_class(**overrides)
 
 
+def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+    """``["learning_rate=1e-3", "network={\\"hidden\\": [32, 32]}"]`` -> a dict of settings."""
+    overrides: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set takes KEY=JSON, got {pair!r}")
+        try:
+            overrides[key] = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"--set {key}: {text!r} is not JSON ({exc})") from None
+    return overrides
+
+
 class Trainer:
     """Trains ``algo`` with ``config`` on ``envs`` (a next-step-autoreset vector env).
 
@@ -100,6 +115,9 @@ class Trainer:
         torch.manual_seed(seed)
         self.model = ActorCritic(obs_dim, act_dim, config.network)
         self.normalizer = RunningNormalizer((obs_dim,), observation_bounds, magnitudes=magnitudes)
+        self.return_scaler = (
+            ReturnScaler(config.num_envs, config.gamma) if config.scale_returns else None
+        )
         self.generator = torch.Generator().manual_seed(seed)
         self.algorithm = (
             PPO(self.model, config, self.generator)
@@ -129,6 +147,7 @@ class Trainer:
                 self.config,
                 seed=self.seed + 1_000_003 * self.updates,
                 shaping=self.shaping,
+                return_scaler=self.return_scaler,
             )
         while self.global_step < total_steps and not should_stop():
             started = time.perf_counter()
@@ -164,6 +183,9 @@ class Trainer:
             "model": self.model.state_dict(),
             "optimizer": self.algorithm.optimizer.state_dict(),
             "normalizer": self.normalizer.state_tensors(),
+            "return_scaler": None
+            if self.return_scaler is None
+            else self.return_scaler.state_tensors(),
             "torch_rng": torch.get_rng_state(),
             "shuffle_rng": self.generator.get_state(),
             "history": self.history,
@@ -190,6 +212,8 @@ class Trainer:
         trainer.model.load_state_dict(state["model"])
         trainer.algorithm.optimizer.load_state_dict(state["optimizer"])
         trainer.normalizer.load_state_dict(state["normalizer"])
+        if trainer.return_scaler is not None:
+            trainer.return_scaler.load_state_dict(state["return_scaler"])
         torch.set_rng_state(state["torch_rng"])
         trainer.generator.set_state(state["shuffle_rng"])
         trainer.global_step, trainer.updates = state["global_step"], state["updates"]

@@ -16,6 +16,7 @@ each check, median and quartile band over seeds, one line per learner).
 
     python bench/seed_sweep.py [--seeds 10] [--learners ours-a2c ours-ppo sb3-a2c sb3-ppo]
         [--a2c-budget 1000000] [--ppo-budget 400000] [--check-every 50000] [--workers 2]
+        [--a2c-set KEY=JSON ...] [--ppo-set KEY=JSON ...] [--full-budget]
 """
 
 from __future__ import annotations
@@ -144,7 +145,10 @@ def main() -> int:
     parser.add_argument("--num-envs", type=int, default=16)
     parser.add_argument("--workers", type=int, default=2, help="runs training at once")
     parser.add_argument("--out", type=Path, default=Path("runs/seed-sweep"))
+    train_c172.add_settings_arguments(parser)
+    train_c172.add_full_budget_argument(parser)
     args = parser.parse_args()
+    settings = train_c172.settings_overrides(parser, args)
     unknown = set(args.learners) - {"ours-a2c", "ours-ppo", "sb3-a2c", "sb3-ppo"}
     if unknown or args.seeds < 1 or args.workers < 1:
         parser.error(f"need --seeds, --workers >= 1 and known learners (not {sorted(unknown)})")
@@ -159,7 +163,9 @@ def main() -> int:
                 "budget": args.a2c_budget if learner.endswith("a2c") else args.ppo_budget,
                 "check_every": args.check_every,
                 "num_envs": args.num_envs,
+                "full_budget": args.full_budget,
                 "eval_workers": 1,
+                "settings": settings,
             },
         }
         for learner in args.learners

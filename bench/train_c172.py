@@ -7,8 +7,9 @@ full 5-minute seed task) with 0 crashes and >= 95 % of the time in band (+-10 ft
 The wall time to the criterion counts training only. At the end, each final policy flies S1-S3.
 
 * ``ours-a2c``, ``ours-ppo``: :mod:`agent` with its defaults (``make_config``) and the C172's
-  settings (``AGENT_SIMS["c172"].settings``, as ``skybridge agent train`` uses them), the C172
-  input bounds and progress shaping of :mod:`agent.agent_sims`.
+  settings (``AGENT_SIMS["c172"].settings``, as ``skybridge agent train`` uses them) under any
+  ``--a2c-set`` / ``--ppo-set KEY=JSON``, the C172 input bounds and progress shaping of
+  :mod:`agent.agent_sims`.
 * ``sb3-a2c``, ``sb3-ppo``: ``stable_baselines3.A2C`` / ``PPO("MlpPolicy", env)`` with default
   settings on a ``DummyVecEnv`` of the same envs.
 * ``ours-ppo-bus``: our PPO over the bus: ``RemoteVectorEnv`` over two ``skybridge bridge``
@@ -17,6 +18,10 @@ The wall time to the criterion counts training only. At the end, each final poli
 
     python bench/train_c172.py [--budget 600000] [--check-every 50000] [--final-episodes 10]
         [--num-envs 16] [--runs ours-a2c ours-ppo ours-ppo-bus sb3-a2c sb3-ppo]
+        [--a2c-set KEY=JSON ...] [--ppo-set KEY=JSON ...] [--full-budget]
+
+A run stops at the first check that meets the criterion, or with ``--full-budget`` trains and
+checks on to its budget; its final policy is then the one at the end of the budget.
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ import sim
 from agent.agent_sims import AGENT_SIMS, c172_progress
 from agent.evaluation import SCENARIOS, PolicySpec, evaluate, evaluate_suite, render_table
 from agent.policy import load_policy
-from agent.trainer import Trainer, make_config
+from agent.trainer import Trainer, make_config, parse_overrides
 from bridge.client import RemoteVectorEnv
 from bridge.session import open_session
 
@@ -138,7 +143,14 @@ def train_ours(run: Run, algo: str, envs: gym.vector.VectorEnv, args: argparse.N
     trainer = Trainer(
         envs,
         algo,
-        make_config(algo, **{**agent_sim.settings.get(algo, {}), "num_envs": args.num_envs}),
+        make_config(
+            algo,
+            **{
+                **agent_sim.settings.get(algo, {}),
+                **args.settings.get(algo, {}),
+                "num_envs": args.num_envs,
+            },
+        ),
         seed=args.seed,
         observation_bounds=agent_sim.observation_bounds,
         shaping=c172_progress,  # the seed task's criterion: no governor, no target steps
@@ -151,13 +163,14 @@ def train_ours(run: Run, algo: str, envs: gym.vector.VectorEnv, args: argparse.N
         nonlocal next_check, done
         if record["global_step"] >= next_check:
             next_check += args.check_every
-            done = check(
+            met = check(
                 run,
                 clock,
                 record["global_step"],
                 lambda p: trainer.save_policy(p.with_suffix(".pt")),
                 args.eval_workers,
             )
+            done = met and not args.full_budget
 
     trainer.train(args.budget, on_update, should_stop=lambda: done)
     run.train_s, run.steps = clock.elapsed(), trainer.global_step
@@ -190,7 +203,8 @@ def train_sb3(run: Run, algo: str, args: argparse.Namespace) -> Path:
                 model.save(path.with_suffix(".zip"))
                 return path.with_suffix(".zip")
 
-            return not check(run, clock, self.num_timesteps, save, args.eval_workers)
+            met = check(run, clock, self.num_timesteps, save, args.eval_workers)
+            return not met or args.full_budget
 
     model.learn(args.budget, callback=Criterion())
     run.train_s, run.steps = clock.elapsed(), model.num_timesteps
@@ -219,6 +233,39 @@ def two_bridges(num_envs: int):
         yield envs
 
 
+def add_full_budget_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--full-budget",
+        action="store_true",
+        help="train on after the criterion, checking to the end (to see a collapse after it)",
+    )
+
+
+def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
+    for algo in ("a2c", "ppo"):
+        parser.add_argument(
+            f"--{algo}-set",
+            action="append",
+            default=[],
+            metavar="KEY=JSON",
+            help=f"override a setting of our {algo.upper()} (repeatable)",
+        )
+
+
+def settings_overrides(
+    parser: argparse.ArgumentParser, args: argparse.Namespace
+) -> dict[str, dict[str, Any]]:
+    """``--a2c-set`` / ``--ppo-set`` as ``{algo: settings}``, each checked by make_config."""
+    settings = {}
+    for algo in ("a2c", "ppo"):
+        try:
+            settings[algo] = parse_overrides(getattr(args, f"{algo}_set"))
+            make_config(algo, **settings[algo])
+        except (ValueError, TypeError) as exc:
+            parser.error(f"--{algo}-set: {exc}")
+    return settings
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -227,6 +274,7 @@ def main() -> None:
     parser.add_argument("--check-every", type=int, default=50_000)
     parser.add_argument("--final-episodes", type=int, default=10, help="per scenario")
     parser.add_argument("--seed", type=int, default=0)
+    add_full_budget_argument(parser)
     parser.add_argument(
         "--eval-workers", type=int, default=2, help="processes for each criterion check"
     )
@@ -236,7 +284,9 @@ def main() -> None:
     parser.add_argument(
         "--runs", nargs="+", default=["ours-a2c", "ours-ppo", "ours-ppo-bus", "sb3-a2c", "sb3-ppo"]
     )
+    add_settings_arguments(parser)
     args = parser.parse_args()
+    args.settings = settings_overrides(parser, args)
     if args.num_envs < 2 or args.num_envs % 2:
         parser.error(f"--num-envs must be an even number >= 2 (two bridges), got {args.num_envs}")
     torch.set_num_threads(1)

@@ -51,7 +51,7 @@ from agent.agent_sims import AGENT_SIMS, parse_agent_sim
 from agent.governor import GovernedVectorEnv
 from agent.plots import plot_training
 from agent.residual import ResidualVectorEnv
-from agent.trainer import ALGORITHMS, Trainer, load_checkpoint, make_config
+from agent.trainer import ALGORITHMS, Trainer, load_checkpoint, make_config, parse_overrides
 from bridge.client import RemoteVectorEnv
 from bridge.embedded import embedded_router
 from bridge.options import add_bus_arguments, bus_argv, open_bus_session, stop_on_signals
@@ -144,20 +144,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_record_argument(parser)
     add_bus_arguments(parser)
     parser.set_defaults(handler=run)
-
-
-def parse_overrides(pairs: list[str]) -> dict[str, Any]:
-    """``["learning_rate=1e-3", "network={\\"hidden\\": [32, 32]}"]`` -> a dict of settings."""
-    overrides: dict[str, Any] = {}
-    for pair in pairs:
-        key, sep, text = pair.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set takes KEY=JSON, got {pair!r}")
-        try:
-            overrides[key] = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"--set {key}: {text!r} is not JSON ({exc})") from None
-    return overrides
 
 
 def build_maddpg(args: argparse.Namespace) -> maddpg.MADDPG:

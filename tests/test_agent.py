@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import sim
+from agent.a2c import A2C
 from agent.agent_sims import (
     C172_OBSERVATION_BOUNDS,
     C172_PROGRESS_ALTITUDE_FT,
@@ -16,8 +17,8 @@ from agent.agent_sims import (
     c172_progress,
 )
 from agent.networks import ActorCritic, NetworkConfig
-from agent.normalization import RunningNormalizer
-from agent.onpolicy import OnPolicyConfig, gae, smoothness_penalty
+from agent.normalization import ReturnScaler, RunningNormalizer
+from agent.onpolicy import OnPolicyConfig, Rollout, gae, smoothness_penalty
 from agent.policy import load_policy
 from agent.trainer import Trainer, make_config
 
@@ -134,10 +135,27 @@ def test_short_training_measurably_improves_the_return(tmp_path, algo):
     assert after > before + 5.0, (before, after)
 
 
-def test_checkpoints_restore_every_state_bit_for_bit_and_resume_deterministically(tmp_path):
+@pytest.mark.parametrize(
+    ("algo", "settings"),
+    [
+        ("ppo", {"minibatch_size": 16, "epochs": 2}),
+        # A2C's fix of docs/agent.md: the return scaler's statistics travel with the checkpoint.
+        (
+            "a2c",
+            {
+                "scale_returns": True,
+                "clip_each_network": True,
+                "network": {"state_dependent_std": False},
+            },
+        ),
+    ],
+)
+def test_checkpoints_restore_every_state_bit_for_bit_and_resume_deterministically(
+    tmp_path, algo, settings
+):
     envs = short_envs(2)
-    config = make_config("ppo", num_envs=2, n_steps=16, minibatch_size=16, epochs=2)
-    trainer = Trainer(envs, "ppo", config, seed=7, observation_bounds=C172_OBSERVATION_BOUNDS)
+    config = make_config(algo, num_envs=2, n_steps=16, **settings)
+    trainer = Trainer(envs, algo, config, seed=7, observation_bounds=C172_OBSERVATION_BOUNDS)
     trainer.train(total_steps=64)
     path = trainer.save_checkpoint(tmp_path / "checkpoint.pt")
     restored = Trainer.from_checkpoint(path, envs)
@@ -154,6 +172,14 @@ def test_checkpoints_restore_every_state_bit_for_bit_and_resume_deterministicall
     np.testing.assert_array_equal(restored.normalizer.mean, trainer.normalizer.mean)
     np.testing.assert_array_equal(restored.normalizer.var, trainer.normalizer.var)
     np.testing.assert_array_equal(restored.normalizer.low, trainer.normalizer.low)
+    if config.scale_returns:
+        scaled, restored_scaled = (
+            trainer.return_scaler.statistics,
+            restored.return_scaler.statistics,
+        )
+        assert scaled.count > 64  # one update of the statistics per env step
+        np.testing.assert_array_equal(restored_scaled.var, scaled.var)
+        assert restored_scaled.count == scaled.count
 
     def resume_and_train() -> list[torch.Tensor]:
         resumed = Trainer.from_checkpoint(path, envs)
@@ -167,6 +193,70 @@ def test_checkpoints_restore_every_state_bit_for_bit_and_resume_deterministicall
     assert not all(
         torch.equal(a, b) for a, b in zip(first, restored.model.parameters(), strict=True)
     )
+    envs.close()
+
+
+def test_the_return_scaler_divides_by_the_running_std_of_the_discounted_return():
+    scaler = ReturnScaler(num_envs=2, gamma=0.5)
+    rewards = np.array([[1.0, 2.0], [1.0, 2.0], [1.0, 2.0]])
+    dones = np.array([[False, True], [False, False], [False, False]])
+    # Discounted returns: env 0 runs on (1, 1.5, 1.75); env 1 ends after its first step (2, 2, 3).
+    returns = np.array([[1.0, 2.0], [1.5, 2.0], [1.75, 3.0]])
+    for t in range(3):
+        scaled = scaler(rewards[t], dones[t])
+        seen = returns[: t + 1].reshape(-1)
+        np.testing.assert_allclose(scaled, rewards[t] / np.sqrt(seen.var() + 1e-8), rtol=1e-6)
+
+
+def clipped_actor_gradient(clip_each_network: bool, target_scale: float) -> float:
+    """The norm of the actor's gradient that one A2C update hands to Adam, with the critic's
+    targets scaled by ``target_scale``."""
+    torch.manual_seed(0)
+    model = ActorCritic(3, 2, NetworkConfig(hidden=(8,)))
+    generator = torch.Generator().manual_seed(1)
+    t, n = 4, 8
+    rollout = Rollout(
+        obs=torch.randn(t, n, 3, generator=generator),
+        next_obs=torch.randn(t, n, 3, generator=generator),
+        actions=torch.randn(t, n, 2, generator=generator),
+        log_probs=torch.zeros(t, n),
+        values=torch.zeros(t, n),
+        advantages=torch.randn(t, n, generator=generator),
+        returns=target_scale * torch.randn(t, n, generator=generator),
+        valid=torch.ones(t, n, dtype=torch.bool),
+    )
+    config = make_config("a2c", num_envs=n, n_steps=t, clip_each_network=clip_each_network)
+    losses = A2C(model, config).update(rollout)
+    assert losses["critic_grad_norm"] > config.max_grad_norm  # the critic's clip is active
+    return torch.nn.utils.get_total_norm([p.grad for p in model.actor.parameters()]).item()
+
+
+def test_clipping_each_network_apart_keeps_the_critics_error_out_of_the_actors_step():
+    # One joint clip: the larger the critic's error, the smaller the actor's clipped gradient.
+    assert clipped_actor_gradient(False, 100.0) < 0.2 * clipped_actor_gradient(False, 10.0)
+    # Apart: the actor's gradient does not depend on the critic's targets at all.
+    apart = clipped_actor_gradient(True, 100.0)
+    assert apart == clipped_actor_gradient(True, 10.0)
+    assert apart <= make_config("a2c").max_grad_norm + 1e-6
+
+
+def test_a_state_independent_std_is_one_parameter_per_action_and_survives_a_policy_file(
+    tmp_path,
+):
+    envs = short_envs(2)
+    network = {"state_dependent_std": False, "init_std": 0.4}
+    trainer = Trainer(envs, "a2c", make_config("a2c", num_envs=2, network=network), seed=0)
+    assert trainer.model.actor.std is None
+    obs = torch.randn(5, 11)
+    np.testing.assert_allclose(trainer.model.actor(obs).stddev.numpy(), 0.4, rtol=1e-6)
+    trainer.train(total_steps=64)
+    distribution = trainer.model.actor(obs)
+    assert torch.equal(distribution.stddev[0], distribution.stddev[4])  # the same in every state
+    assert not torch.allclose(distribution.stddev, torch.tensor(0.4))  # and learned
+    policy = load_policy(trainer.save_policy(tmp_path / "policy.pt"))
+    raw, _ = envs.reset(seed=3)
+    expected = trainer.model.actor(torch.from_numpy(trainer.normalizer(raw))).mean
+    np.testing.assert_allclose(policy.act(raw), expected.clamp(-1, 1).detach().numpy(), atol=1e-6)
     envs.close()
 
 
