@@ -129,7 +129,10 @@ def save_policy(
 def _loader(policy_class: type[Policy]) -> Callable[[dict[str, Any]], Policy]:
     def load(state: dict[str, Any]) -> Policy:
         network = NetworkConfig(**{**state["network"], "hidden": tuple(state["network"]["hidden"])})
-        actor = make_actor(state["obs_dim"], state["act_dim"], network)
+        # The actor's initialisation draws from torch's global generator: loading a policy
+        # inside a training process (a criterion check) must not change what training draws.
+        with torch.random.fork_rng(devices=[]):
+            actor = make_actor(state["obs_dim"], state["act_dim"], network)
         actor.load_state_dict(state["actor"])
         if not all(torch.isfinite(p).all() for p in actor.parameters()):
             raise ValueError("the policy's weights are not all finite (a diverged training?)")

@@ -10,6 +10,8 @@ import torch
 import sim
 from agent.a2c import A2C
 from agent.agent_sims import (
+    AGENT_SIMS,
+    C172_A2C_SETTINGS,
     C172_OBSERVATION_BOUNDS,
     C172_PROGRESS_ALTITUDE_FT,
     C172_PROGRESS_CAP,
@@ -21,6 +23,8 @@ from agent.normalization import ReturnScaler, RunningNormalizer
 from agent.onpolicy import OnPolicyConfig, Rollout, gae, smoothness_penalty
 from agent.policy import load_policy
 from agent.trainer import Trainer, make_config
+from sim.c172 import OBSERVATION_INDEX
+from sim.flight import fly_batch
 
 SHORT = {"episode_s": 6.0}
 
@@ -133,6 +137,34 @@ def test_short_training_measurably_improves_the_return(tmp_path, algo):
     after = evaluate_return(load_policy(trainer.save_policy(tmp_path / "after.pt")), seeds)
     envs.close()
     assert after > before + 5.0, (before, after)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a2c_learns_the_seed_tasks_heading_hold_on_every_seed_tried(tmp_path, seed):
+    # A loose version of bench/seed_sweep.py's criterion, inside the suite's time: the C172's
+    # A2C, 200 k steps on the seed task (about 90 s). Heading comes first (docs/agent.md, "A2C");
+    # the untrained policy flies on with the start's 20 deg mean heading error.
+    torch.set_num_threads(1)
+    agent_sim = AGENT_SIMS["c172"]
+    envs = gym.make_vec(sim.C172_ENV_ID, 16, vectorization_mode="sync", task="hold-short")
+    trainer = Trainer(
+        envs,
+        "a2c",
+        make_config("a2c", **C172_A2C_SETTINGS),
+        seed=seed,
+        observation_bounds=agent_sim.observation_bounds,
+        shaping=c172_progress,
+        magnitudes=agent_sim.magnitudes,
+    )
+    trainer.train(total_steps=200_000)
+    envs.close()
+    policy = load_policy(trainer.save_policy(tmp_path / "a2c.pt"))
+    flights = [gym.make(sim.C172_ENV_ID, task="hold-short") for _ in range(8)]
+    logs = fly_batch(flights, policy, list(range(100, 108)), agent_hz=10.0)
+    heading = OBSERVATION_INDEX["heading_error"]
+    last_20_s = [np.abs(np.asarray(log.observations)[-200:, heading]).mean() for log in logs]
+    assert not any(log.terminated for log in logs)
+    assert np.mean(last_20_s) <= 10.0, last_20_s
 
 
 @pytest.mark.parametrize(
@@ -272,6 +304,9 @@ def test_policy_files_act_on_one_observation_or_a_batch_and_reject_other_files(t
     np.testing.assert_allclose(policy.act(obs[0]), batch[0], atol=1e-6)
     assert policy.name == "test"
     assert policy.metadata["algo"] == "a2c"
+    drawn = torch.get_rng_state()
+    load_policy(tmp_path / "policy.pt")
+    assert torch.equal(torch.get_rng_state(), drawn)  # a criterion check leaves training be
     (tmp_path / "junk.pt").write_bytes(b"not a torch file")
     with pytest.raises(ValueError, match="not a readable"):
         load_policy(tmp_path / "junk.pt")

@@ -11,6 +11,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import sim
+from agent.agent_sims import AGENT_SIMS, C172_A2C_SETTINGS, c172_progress
+from agent.trainer import Trainer, make_config
 from bridge.bus import BridgeError, BridgeRejected
 from bridge.client import RemoteEnv, RemoteVectorEnv
 from bridge.protocol import (
@@ -114,6 +116,35 @@ def test_remote_env_passes_gymnasium_check_env(router_endpoint, hosted):
     env.close()
     # Its own session is closed with it (a session left open keeps the process alive).
     assert env.bus.session.is_closed()
+
+
+def test_a2c_trained_over_the_bus_ends_with_the_bits_trained_in_process(router_endpoint, hosted):
+    # The C172's A2C as shipped (each network clipped apart, the shaped return scaled), over
+    # several episode ends: the return scaler and the autoreset must agree on both sides.
+    hosted("train", 2, episode_s=SHORT_EPISODES_S)
+    remote = RemoteVectorEnv("c172", 2, connect=[router_endpoint], bridges=["train"])
+    local = gym.make_vec(sim.C172_ENV_ID, 2, vectorization_mode="sync", episode_s=SHORT_EPISODES_S)
+    agent_sim = AGENT_SIMS["c172"]
+
+    def train(envs: gym.vector.VectorEnv) -> list:
+        config = make_config("a2c", **{**C172_A2C_SETTINGS, "num_envs": 2, "n_steps": 16})
+        trainer = Trainer(
+            envs,
+            "a2c",
+            config,
+            seed=4,
+            observation_bounds=agent_sim.observation_bounds,
+            shaping=c172_progress,
+            magnitudes=agent_sim.magnitudes,
+        )
+        trainer.train(total_steps=160)  # 80 steps an env: two and a half episodes
+        return [*trainer.model.state_dict().values(), trainer.return_scaler.statistics.var]
+
+    got, want = train(remote), train(local)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    remote.close()
+    local.close()
 
 
 def test_stable_baselines3_trains_on_remote_env_unchanged(router_endpoint, hosted):
