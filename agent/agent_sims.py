@@ -118,6 +118,44 @@ c172_progress = C172Progress(
     C172_PROGRESS_ALTITUDE_FT, C172_PROGRESS_HEADING_DEG, C172_PROGRESS_CAP, C172_PROGRESS_CAP
 )
 
+
+@dataclass(frozen=True)
+class C172Precision:
+    """Pay ``weight * exp(-|altitude error| / altitude_ft)`` a step: the env's altitude reward
+    at the seed task's criterion's scale.
+
+    The env pays ``0.5 * exp(-|e| / 100 ft)``, so holding 8 ft off the target earns only 0.014 a
+    step (of at most 1) more than holding 11 ft off it, and a policy's steady offset drifts with
+    the noise of its updates across the criterion's +-10 ft band (an A2C run that reached the
+    criterion and then held 10.7 ft off it; docs/agent.md, "A2C"). At 10 ft the same 3 ft are
+    worth 4 times as much. Bounded, training only, like the progress term.
+    """
+
+    weight: float
+    altitude_ft: float
+
+    def __call__(
+        self, previous: np.ndarray, current: np.ndarray, infos: dict[str, Any]
+    ) -> np.ndarray:
+        return self.weight * np.exp(-np.abs(current[:, ALTITUDE_ERROR]) / self.altitude_ft)
+
+
+@dataclass(frozen=True)
+class C172SeedTaskShaping:
+    """The seed task's training-only terms (bench/train_c172.py): progress and precision."""
+
+    progress: C172Progress
+    precision: C172Precision
+
+    def __call__(
+        self, previous: np.ndarray, current: np.ndarray, infos: dict[str, Any]
+    ) -> np.ndarray:
+        return self.progress(previous, current, infos) + self.precision(previous, current, infos)
+
+
+c172_seed_task_shaping = C172SeedTaskShaping(c172_progress, C172Precision(0.5, 10.0))
+
+
 # The residual policy starts from the PID's flight (552 ft/min climbs, 564 ft/min descents,
 # 3.95 deg/s turns), so its progress pays up to faster rates: a 1200 ft/min climb or descent
 # (2 ft a step) earns 0.06 a step, a 6.75 deg/s turn 0.0675. A degree of heading pays as much

@@ -8,7 +8,8 @@ The wall time to the criterion counts training only. At the end, each final poli
 
 * ``ours-a2c``, ``ours-ppo``: :mod:`agent` with its defaults (``make_config``) and the C172's
   settings (``AGENT_SIMS["c172"].settings``, as ``skybridge agent train`` uses them) under any
-  ``--a2c-set`` / ``--ppo-set KEY=JSON``, the C172 input bounds and progress shaping of
+  ``--a2c-set`` / ``--ppo-set KEY=JSON``, the C172 input bounds and the seed task's
+  training-only shaping (progress and precision, ``c172_seed_task_shaping``) of
   :mod:`agent.agent_sims`.
 * ``sb3-a2c``, ``sb3-ppo``: ``stable_baselines3.A2C`` / ``PPO("MlpPolicy", env)`` with default
   settings on a ``DummyVecEnv`` of the same envs.
@@ -43,7 +44,7 @@ from rich.console import Console
 from rich.table import Table
 
 import sim
-from agent.agent_sims import AGENT_SIMS, c172_progress
+from agent.agent_sims import AGENT_SIMS, c172_seed_task_shaping
 from agent.evaluation import SCENARIOS, PolicySpec, evaluate, evaluate_suite, render_table
 from agent.policy import load_policy
 from agent.trainer import Trainer, make_config, parse_overrides
@@ -153,7 +154,7 @@ def train_ours(run: Run, algo: str, envs: gym.vector.VectorEnv, args: argparse.N
         ),
         seed=args.seed,
         observation_bounds=agent_sim.observation_bounds,
-        shaping=c172_progress,  # the seed task's criterion: no governor, no target steps
+        shaping=c172_seed_task_shaping,  # the seed task's criterion: no governor, no steps
         magnitudes=agent_sim.magnitudes,
     )
     clock, next_check = Clock(), args.check_every

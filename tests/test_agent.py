@@ -17,6 +17,7 @@ from agent.agent_sims import (
     C172_PROGRESS_CAP,
     C172_PROGRESS_HEADING_DEG,
     c172_progress,
+    c172_seed_task_shaping,
 )
 from agent.networks import ActorCritic, NetworkConfig
 from agent.normalization import ReturnScaler, RunningNormalizer
@@ -142,7 +143,7 @@ def test_short_training_measurably_improves_the_return(tmp_path, algo):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_a2c_learns_the_seed_tasks_heading_hold_on_every_seed_tried(tmp_path, seed):
     # A loose version of bench/seed_sweep.py's criterion, inside the suite's time: the C172's
-    # A2C, 200 k steps on the seed task (about 90 s). Heading comes first (docs/agent.md, "A2C");
+    # A2C, 300 k steps on the seed task (about 140 s). Heading comes first (docs/agent.md, "A2C");
     # the untrained policy flies on with the start's 20 deg mean heading error.
     torch.set_num_threads(1)
     agent_sim = AGENT_SIMS["c172"]
@@ -153,10 +154,10 @@ def test_a2c_learns_the_seed_tasks_heading_hold_on_every_seed_tried(tmp_path, se
         make_config("a2c", **C172_A2C_SETTINGS),
         seed=seed,
         observation_bounds=agent_sim.observation_bounds,
-        shaping=c172_progress,
+        shaping=c172_seed_task_shaping,
         magnitudes=agent_sim.magnitudes,
     )
-    trainer.train(total_steps=200_000)
+    trainer.train(total_steps=300_000)
     envs.close()
     policy = load_policy(trainer.save_policy(tmp_path / "a2c.pt"))
     flights = [gym.make(sim.C172_ENV_ID, task="hold-short") for _ in range(8)]

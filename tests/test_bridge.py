@@ -11,7 +11,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import sim
-from agent.agent_sims import AGENT_SIMS, C172_A2C_SETTINGS, c172_progress
+from agent.agent_sims import AGENT_SIMS, C172_A2C_SETTINGS, c172_seed_task_shaping
 from agent.trainer import Trainer, make_config
 from bridge.bus import BridgeError, BridgeRejected
 from bridge.client import RemoteEnv, RemoteVectorEnv
@@ -134,7 +134,7 @@ def test_a2c_trained_over_the_bus_ends_with_the_bits_trained_in_process(router_e
             config,
             seed=4,
             observation_bounds=agent_sim.observation_bounds,
-            shaping=c172_progress,
+            shaping=c172_seed_task_shaping,
             magnitudes=agent_sim.magnitudes,
         )
         trainer.train(total_steps=160)  # 80 steps an env: two and a half episodes
