@@ -47,7 +47,7 @@ class A2CConfig(OnPolicyConfig):
 
     ``clip_each_network`` clips the actor's and the critic's gradients to ``max_grad_norm``
     each instead of together: with one joint clip the critic's gradient, which grows with the
-    returns, sets the norm and cuts the actor's step (docs/agent.md, "A2C")."""
+    returns, sets the norm and cuts the actor's step (docs/agent.md, "A2C on every seed")."""
 
     normalize_advantage: bool = True
     clip_each_network: bool = False
@@ -75,7 +75,7 @@ class A2C:
         )
         self.optimizer.zero_grad()
         loss.backward()
-        # Each network's norm before any clip: the diagnosis of docs/agent.md ("A2C").
+        # Each network's norm before any clip: docs/agent.md's diagnosis ("A2C on every seed").
         actor, critic = list(self.model.actor.parameters()), list(self.model.critic.parameters())
         actor_norm = get_total_norm([p.grad for p in actor])
         critic_norm = get_total_norm([p.grad for p in critic])

@@ -127,8 +127,8 @@ class C172Precision:
     The env pays ``0.5 * exp(-|e| / 100 ft)``, so holding 8 ft off the target earns only 0.014 a
     step (of at most 1) more than holding 11 ft off it, and a policy's steady offset drifts with
     the noise of its updates across the criterion's +-10 ft band (an A2C run that reached the
-    criterion and then held 10.7 ft off it; docs/agent.md, "A2C"). At 10 ft the same 3 ft are
-    worth 4 times as much. Bounded, training only, like the progress term.
+    criterion and then held 10.7 ft off it; docs/agent.md, "A2C on every seed"). At 10 ft the
+    same 3 ft are worth 4 times as much. Bounded, training only, like the progress term.
     """
 
     weight: float
@@ -242,8 +242,8 @@ AGENT_SIMS: dict[str, AgentSim] = {
         shaping=C172Shaping(c172_progress),
         governor=GovernorConfig(),
         # A2C: each network clipped apart, the shaped return scaled and one std per action
-        # (docs/agent.md, "A2C": without them the critic's growing error set the clipped norm
-        # and most seeds never learned); 1e-3 instead of the default 7e-4 learning rate.
+        # (docs/agent.md, "A2C on every seed": without them the critic's growing error set the
+        # clipped norm and most seeds never learned); 1e-3 instead of the default 7e-4.
         settings={"a2c": C172_A2C_SETTINGS},
     ),
     "c172-residual": AgentSim(

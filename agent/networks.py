@@ -6,11 +6,11 @@ independent Gaussian per action instead of one shared by all four: the standard 
 state-dependent, ``softplus(head(x)) + min_std``, so the policy can be sure in steady flight
 and explore after a target change, or (``state_dependent_std=False``) one learned parameter per
 action, ``softplus(p) + min_std``, which A2C's single unclipped step cannot shrink in one
-region of the state space while the rest still explores (docs/agent.md, "A2C"). Sampled actions
-are *not* squashed: the env clips them to [-1, 1] and the unclipped sample is what the
-log-probability is taken of (the 37 PPO details, continuous-action detail 5). Actor and critic
-are separate Tanh MLPs, orthogonally initialised (hidden sqrt(2), mean head 0.01, value head
-1), as SB3 and CleanRL do.
+region of the state space while the rest still explores (docs/agent.md, "A2C on every seed").
+Sampled actions are *not* squashed: the env clips them to [-1, 1] and the unclipped sample is
+what the log-probability is taken of (the 37 PPO details, continuous-action detail 5). Actor
+and critic are separate Tanh MLPs, orthogonally initialised (hidden sqrt(2), mean head 0.01,
+value head 1), as SB3 and CleanRL do.
 
 The forward passes call ``torch.nn.functional`` on the layers' parameters instead of calling
 the layers: on networks this small, ``nn.Module.__call__``'s per-call bookkeeping costs more

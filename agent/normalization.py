@@ -111,7 +111,7 @@ class ReturnScaler:
     Gymnasium's ``NormalizeReward`` and SB3's ``VecNormalize(norm_reward=True)`` do, but on
     the reward the learner sees (the env's plus any training-only shaping), so the shaping keeps
     its weight against the env's reward. The critic's targets then stay near unit scale however
-    much the returns grow as the policy improves (docs/agent.md, "A2C").
+    much the returns grow as the policy improves (docs/agent.md, "A2C on every seed").
 
     The statistics travel with a checkpoint (:meth:`state_tensors`); each env's running return
     does not: a resumed run starts fresh episodes, whose returns start at 0.

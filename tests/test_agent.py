@@ -143,8 +143,8 @@ def test_short_training_measurably_improves_the_return(tmp_path, algo):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_a2c_learns_the_seed_tasks_heading_hold_on_every_seed_tried(tmp_path, seed):
     # A loose version of bench/seed_sweep.py's criterion, inside the suite's time: the C172's
-    # A2C, 300 k steps on the seed task (about 140 s). Heading comes first (docs/agent.md, "A2C");
-    # the untrained policy flies on with the start's 20 deg mean heading error.
+    # A2C, 300 k steps on the seed task (about 140 s). Heading comes first (docs/agent.md, "A2C
+    # on every seed"); after one update the policy ends these episodes 52-106 deg off heading.
     torch.set_num_threads(1)
     agent_sim = AGENT_SIMS["c172"]
     envs = gym.make_vec(sim.C172_ENV_ID, 16, vectorization_mode="sync", task="hold-short")
@@ -281,13 +281,14 @@ def test_a_state_independent_std_is_one_parameter_per_action_and_survives_a_poli
     trainer = Trainer(envs, "a2c", make_config("a2c", num_envs=2, network=network), seed=0)
     assert trainer.model.actor.std is None
     obs = torch.randn(5, 11)
-    np.testing.assert_allclose(trainer.model.actor(obs).stddev.numpy(), 0.4, rtol=1e-6)
+    np.testing.assert_allclose(trainer.model.actor(obs).stddev.detach(), 0.4, rtol=1e-6)
     trainer.train(total_steps=64)
     distribution = trainer.model.actor(obs)
     assert torch.equal(distribution.stddev[0], distribution.stddev[4])  # the same in every state
     assert not torch.allclose(distribution.stddev, torch.tensor(0.4))  # and learned
     policy = load_policy(trainer.save_policy(tmp_path / "policy.pt"))
     raw, _ = envs.reset(seed=3)
+    trainer.normalizer.training = False  # as the policy file's: normalise without updating
     expected = trainer.model.actor(torch.from_numpy(trainer.normalizer(raw))).mean
     np.testing.assert_allclose(policy.act(raw), expected.clamp(-1, 1).detach().numpy(), atol=1e-6)
     envs.close()
