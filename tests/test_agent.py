@@ -140,6 +140,7 @@ def test_short_training_measurably_improves_the_return(tmp_path, algo):
     assert after > before + 5.0, (before, after)
 
 
+@pytest.mark.timeout(600)  # about 140 s here: the suite's 180 s is for tests that should be fast
 @pytest.mark.parametrize("seed", [0, 1])
 def test_a2c_learns_the_seed_tasks_heading_hold_on_every_seed_tried(tmp_path, seed):
     # A loose version of bench/seed_sweep.py's criterion, inside the suite's time: the C172's
