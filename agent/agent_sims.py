@@ -222,11 +222,20 @@ DRONE_SETTINGS: dict[str, dict[str, Any]] = {
     "reinforce": {**_DRONE_COMMON, "num_envs": 32, "learning_rate": 1e-3},
 }
 
+# Both on-policy learners on the C172 (docs/agent.md, "A2C on every seed"): the shaped return
+# scaled, one std per action (the state-dependent head collapsed) and the learning rate annealed
+# to 0 over the run (at a constant rate a steady altitude offset kept drifting across the band).
+C172_ON_POLICY_SETTINGS: dict[str, Any] = {
+    "scale_returns": True,
+    "anneal_lr": True,
+    "network": {"state_dependent_std": False},
+}
+# A2C also clips each network apart (one joint clip let the critic's growing error set the
+# clipped norm) and steps at 1e-3 instead of the default 7e-4.
 C172_A2C_SETTINGS: dict[str, Any] = {
+    **C172_ON_POLICY_SETTINGS,
     "learning_rate": 1e-3,
     "clip_each_network": True,
-    "scale_returns": True,
-    "network": {"state_dependent_std": False},
 }
 
 # Each drone algorithm's training budget (`make drone-policies`, bench/drone.py).
@@ -241,10 +250,7 @@ AGENT_SIMS: dict[str, AgentSim] = {
         magnitudes=C172_MAGNITUDES,
         shaping=C172Shaping(c172_progress),
         governor=GovernorConfig(),
-        # A2C: each network clipped apart, the shaped return scaled and one std per action
-        # (docs/agent.md, "A2C on every seed": without them the critic's growing error set the
-        # clipped norm and most seeds never learned); 1e-3 instead of the default 7e-4.
-        settings={"a2c": C172_A2C_SETTINGS},
+        settings={"a2c": C172_A2C_SETTINGS, "ppo": C172_ON_POLICY_SETTINGS},
     ),
     "c172-residual": AgentSim(
         name="c172-residual",

@@ -72,17 +72,29 @@ def make_config(algo: str, **overrides: Any) -> OnPolicyConfig:
     return config_class(**overrides)
 
 
-def parse_overrides(pairs: list[str]) -> dict[str, Any]:
-    """``["learning_rate=1e-3", "network={\\"hidden\\": [32, 32]}"]`` -> a dict of settings."""
+def merge_settings(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``overrides`` on top, nested settings merged key by key: an override of
+    ``network={"hidden": [32, 32]}`` keeps the base's other network settings."""
+    merged = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            value = merge_settings(merged[key], value)
+        merged[key] = value
+    return merged
+
+
+def parse_overrides(pairs: list[str], flag: str = "--set") -> dict[str, Any]:
+    """``["learning_rate=1e-3", "network={\\"hidden\\": [32, 32]}"]`` -> a dict of settings;
+    errors name the command line's ``flag``."""
     overrides: dict[str, Any] = {}
     for pair in pairs:
         key, sep, text = pair.partition("=")
         if not sep or not key:
-            raise ValueError(f"--set takes KEY=JSON, got {pair!r}")
+            raise ValueError(f"{flag} takes KEY=JSON, got {pair!r}")
         try:
             overrides[key] = json.loads(text)
         except json.JSONDecodeError as exc:
-            raise ValueError(f"--set {key}: {text!r} is not JSON ({exc})") from None
+            raise ValueError(f"{flag} {key}: {text!r} is not JSON ({exc})") from None
     return overrides
 
 

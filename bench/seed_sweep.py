@@ -12,10 +12,16 @@ interquartile mean of the steps and of the training wall time to it, with a 95 %
 interval (10 000 resamples of the seeds, seeded); and for every seed, whether its last check
 stayed within 2 points of its best one (no collapse after the criterion). Written to
 ``--out``: ``sweep.json`` (every check of every run) and ``curves.png`` (the time in band at
-each check, median and quartile band over seeds, one line per learner).
+each check, median and quartile band over seeds, one line per learner), rewritten after every
+run. Each final policy then flies ``--final-episodes`` of each of S1-S3 from seed 5000 (seeds
+the checks never flew).
 
-    python bench/seed_sweep.py [--seeds 10] [--learners ours-a2c ours-ppo sb3-a2c sb3-ppo]
-        [--a2c-budget 1000000] [--ppo-budget 400000] [--check-every 50000] [--workers 2]
+SB3's learners (:mod:`train_c172`: defaults, or ``-zoo`` for rl-baselines3-zoo's tuned
+settings) may train on fewer seeds (``--sb3-seeds``).
+
+    python bench/seed_sweep.py [--seeds 10] [--learners ours-a2c ours-ppo sb3-a2c sb3-ppo
+        sb3-a2c-zoo sb3-ppo-zoo] [--sb3-seeds N] [--a2c-budget 1000000] [--ppo-budget 400000]
+        [--check-every 50000] [--workers 2] [--final-episodes 10]
         [--a2c-set KEY=JSON ...] [--ppo-set KEY=JSON ...] [--full-budget]
 """
 
@@ -37,23 +43,35 @@ import numpy as np
 import torch
 import train_c172
 
+from agent.evaluation import PolicySpec, evaluate_suite
+
 COLLAPSE_POINTS = 2.0  # a last check more than this below the best is a collapse
 BOOTSTRAP_RESAMPLES = 10_000
+FINAL_FIRST_SEED = 5000  # the final policies fly seeds none of the checks saw
+FINAL_FIGURES = ("episodes", "crashes", "in_band_pct", "altitude_rms_ft", "heading_rms_deg")
+LEARNERS = ("ours-a2c", "ours-ppo", *train_c172.SB3_LEARNERS)
 
 
 def train_one(job: dict[str, Any]) -> dict[str, Any]:
-    """One learner on one seed (a worker process): its checks and time to the criterion."""
+    """One learner on one seed (a worker process): its checks, time to the criterion and its
+    final policy's figures in S1-S3."""
     torch.set_num_threads(1)
     learner, seed = job["learner"], job["seed"]
     args = argparse.Namespace(**job["args"], seed=seed)
     run = train_c172.Run(f"{learner}-seed{seed}", Path(job["folder"]))
-    algo = learner.split("-", 1)[1]
     if learner.startswith("ours-"):
         envs = train_c172.local_envs(args.num_envs)
-        train_c172.train_ours(run, algo, envs, args)
+        final = train_c172.train_ours(run, learner.removeprefix("ours-"), envs, args)
         envs.close()
     else:
-        train_c172.train_sb3(run, algo, args)
+        final = train_c172.train_sb3(run, learner, args)
+    suite = evaluate_suite(
+        {learner: PolicySpec("file", str(final))},
+        episodes=args.final_episodes,
+        first_seed=FINAL_FIRST_SEED,
+        workers=1,
+        loader=train_c172.load_any,
+    )
     return {
         "learner": learner,
         "seed": seed,
@@ -62,6 +80,10 @@ def train_one(job: dict[str, Any]) -> dict[str, Any]:
         "steps": run.steps,
         "train_s": run.train_s,
         "checks": [list(c) for c in run.checks],
+        "final": {
+            scenario: {key: getattr(results[learner].figures, key) for key in FINAL_FIGURES}
+            for scenario, results in suite.results.items()
+        },
     }
 
 
@@ -98,6 +120,17 @@ def summarize(learner: str, runs: list[dict[str, Any]]) -> dict[str, Any]:
         if r["checks"]
     )
     summary["failed_seeds"] = [r["seed"] for r in runs if r["criterion_steps"] is None]
+    summary["final"] = {
+        scenario: {
+            "crashes": sum(r["final"][scenario]["crashes"] for r in runs),
+            "seeds_crashing": [r["seed"] for r in runs if r["final"][scenario]["crashes"]],
+            **{
+                f"median_{key}": float(np.median([r["final"][scenario][key] for r in runs]))
+                for key in ("in_band_pct", "altitude_rms_ft", "heading_rms_deg")
+            },
+        }
+        for scenario in runs[0]["final"]
+    }
     return summary
 
 
@@ -131,27 +164,43 @@ def plot_curves(runs: list[dict[str, Any]], path: Path) -> None:
     plt.close(fig)
 
 
+def write_results(runs: list[dict[str, Any]], args: argparse.Namespace) -> list[dict[str, Any]]:
+    """``sweep.json`` and ``curves.png`` of the runs so far; the summaries per learner."""
+    learners = [learner for learner in args.learners if any(r["learner"] == learner for r in runs)]
+    summaries = [summarize(learner, [r for r in runs if r["learner"] == learner])
+                 for learner in learners]  # fmt: skip
+    (args.out / "sweep.json").write_text(
+        json.dumps({"summaries": summaries, "runs": runs, "settings": vars(args)}, default=str)
+    )
+    plot_curves(runs, args.out / "curves.png")
+    return summaries
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--learners", nargs="+", default=list(LEARNERS), choices=LEARNERS)
     parser.add_argument(
-        "--learners", nargs="+", default=["ours-a2c", "ours-ppo", "sb3-a2c", "sb3-ppo"]
+        "--sb3-seeds", type=int, default=None, help="seeds for SB3's learners (default: --seeds)"
     )
     parser.add_argument("--a2c-budget", type=int, default=1_000_000)
     parser.add_argument("--ppo-budget", type=int, default=400_000)
     parser.add_argument("--check-every", type=int, default=50_000)
     parser.add_argument("--num-envs", type=int, default=16)
+    parser.add_argument(
+        "--final-episodes", type=int, default=10, help="of each of S1-S3, for each final policy"
+    )
     parser.add_argument("--workers", type=int, default=2, help="runs training at once")
     parser.add_argument("--out", type=Path, default=Path("runs/seed-sweep"))
     train_c172.add_settings_arguments(parser)
     train_c172.add_full_budget_argument(parser)
     args = parser.parse_args()
     settings = train_c172.settings_overrides(parser, args)
-    unknown = set(args.learners) - {"ours-a2c", "ours-ppo", "sb3-a2c", "sb3-ppo"}
-    if unknown or args.seeds < 1 or args.workers < 1:
-        parser.error(f"need --seeds, --workers >= 1 and known learners (not {sorted(unknown)})")
+    sb3_seeds = args.seeds if args.sb3_seeds is None else args.sb3_seeds
+    if min(args.seeds, sb3_seeds, args.workers, args.final_episodes) < 1:
+        parser.error("--seeds, --sb3-seeds, --workers and --final-episodes must be >= 1")
     args.out.mkdir(parents=True, exist_ok=True)
     folder = tempfile.mkdtemp(prefix="seed-sweep-")
     jobs = [
@@ -160,38 +209,41 @@ def main() -> int:
             "seed": seed,
             "folder": folder,
             "args": {
-                "budget": args.a2c_budget if learner.endswith("a2c") else args.ppo_budget,
+                "budget": args.a2c_budget if "-a2c" in learner else args.ppo_budget,
                 "check_every": args.check_every,
                 "num_envs": args.num_envs,
                 "full_budget": args.full_budget,
                 "eval_workers": 1,
+                "final_episodes": args.final_episodes,
                 "settings": settings,
             },
         }
         for learner in args.learners
-        for seed in range(args.seeds)
+        for seed in range(sb3_seeds if learner.startswith("sb3-") else args.seeds)
     ]
     with multiprocessing.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
         runs = []
         for done, run in enumerate(pool.imap(train_one, jobs), 1):
             runs.append(run)
+            summaries = write_results(runs, args)  # after every run: a stopped sweep keeps them
             print(f"[{done}/{len(jobs)}] {run['learner']} seed {run['seed']}: criterion at "
                   f"{run['criterion_steps']} steps", flush=True)  # fmt: skip
-    summaries = [summarize(learner, [r for r in runs if r["learner"] == learner])
-                 for learner in args.learners]  # fmt: skip
-    (args.out / "sweep.json").write_text(
-        json.dumps({"summaries": summaries, "runs": runs, "settings": vars(args)}, default=str)
-    )
-    plot_curves(runs, args.out / "curves.png")
-    print(f"{'learner':<10} {'met':>7} {'steps to criterion: IQM [95 % CI]':>38} "
+    print(f"{'learner':<12} {'met':>7} {'steps to criterion: IQM [95 % CI]':>38} "
           f"{'wall s: IQM [95 % CI]':>28} {'no collapse':>12}")  # fmt: skip
     for s in summaries:
         steps = interval_text(s["criterion_steps"], ",.0f")
         wall = interval_text(s["criterion_s"], ".0f")
         print(
-            f"{s['learner']:<10} {s['met']:>3}/{s['seeds']:<3} {steps:>38} {wall:>28} "
+            f"{s['learner']:<12} {s['met']:>3}/{s['seeds']:<3} {steps:>38} {wall:>28} "
             f"{s['no_collapse']:>5}/{s['seeds']:<6}"
         )
+    print(f"final policies, {args.final_episodes} episodes of each scenario from seed "
+          f"{FINAL_FIRST_SEED}: median over seeds (crashes in all, seeds crashing)")  # fmt: skip
+    for s in summaries:
+        print(f"{s['learner']:<12}", "  ".join(
+            f"{scenario} {f['median_in_band_pct']:5.1f} % in band, alt RMS "
+            f"{f['median_altitude_rms_ft']:6.1f} ft ({f['crashes']}, {f['seeds_crashing']})"
+            for scenario, f in s["final"].items()))  # fmt: skip
     print(f"wrote {args.out / 'sweep.json'} and {args.out / 'curves.png'}")
     return 0
 

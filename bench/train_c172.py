@@ -12,13 +12,14 @@ The wall time to the criterion counts training only. At the end, each final poli
   training-only shaping (progress and precision, ``c172_seed_task_shaping``) of
   :mod:`agent.agent_sims`.
 * ``sb3-a2c``, ``sb3-ppo``: ``stable_baselines3.A2C`` / ``PPO("MlpPolicy", env)`` with default
-  settings on a ``DummyVecEnv`` of the same envs.
+  settings on a ``DummyVecEnv`` of the same envs; ``sb3-a2c-zoo``, ``sb3-ppo-zoo`` with
+  rl-baselines3-zoo's tuned settings for a task of this size (:data:`SB3_ZOO_SETTINGS`).
 * ``ours-ppo-bus``: our PPO over the bus: ``RemoteVectorEnv`` over two ``skybridge bridge``
   processes of ``--num-envs / 2`` aircraft each (both cores step), through an embedded
   router. Its steps/s is compared with ``ours-ppo``'s, both measured over training only.
 
     python bench/train_c172.py [--budget 600000] [--check-every 50000] [--final-episodes 10]
-        [--num-envs 16] [--runs ours-a2c ours-ppo ours-ppo-bus sb3-a2c sb3-ppo]
+        [--num-envs 16] [--runs ours-a2c ours-ppo ours-ppo-bus sb3-a2c sb3-ppo sb3-a2c-zoo ...]
         [--a2c-set KEY=JSON ...] [--ppo-set KEY=JSON ...] [--full-budget]
 
 A run stops at the first check that meets the criterion, or with ``--full-budget`` trains and
@@ -47,7 +48,7 @@ import sim
 from agent.agent_sims import AGENT_SIMS, c172_seed_task_shaping
 from agent.evaluation import SCENARIOS, PolicySpec, evaluate, evaluate_suite, render_table
 from agent.policy import load_policy
-from agent.trainer import Trainer, make_config, parse_overrides
+from agent.trainer import Trainer, make_config, merge_settings, parse_overrides
 from bridge.client import RemoteVectorEnv
 from bridge.session import open_session
 
@@ -56,18 +57,64 @@ CRITERION_SEEDS = list(range(20))
 CRITERION_IN_BAND_PCT = 95.0
 
 
+# rl-baselines3-zoo's tuned settings (hyperparams/a2c.yml and ppo.yml, "BipedalWalker-v3": a
+# continuous-control task of the C172's size, 24 inputs and 4 actions). Their "normalize: true"
+# is VecNormalize of the inputs and rewards; "lin_X" a learning rate falling linearly from X to
+# 0. The envs stay the bench's 16 (the zoo's PPO uses 32).
+SB3_ZOO_SETTINGS: dict[str, dict[str, Any]] = {
+    "a2c": {
+        "ent_coef": 0.0,
+        "max_grad_norm": 0.5,
+        "n_steps": 8,
+        "gae_lambda": 0.9,
+        "vf_coef": 0.4,
+        "gamma": 0.99,
+        "use_rms_prop": True,
+        "normalize_advantage": False,
+        "linear_learning_rate": 0.00096,
+        "use_sde": True,
+        "policy_kwargs": {"log_std_init": -2, "ortho_init": False},
+    },
+    "ppo": {
+        "n_steps": 2048,
+        "batch_size": 64,
+        "gae_lambda": 0.95,
+        "gamma": 0.999,
+        "n_epochs": 10,
+        "ent_coef": 0.0,
+        "learning_rate": 3e-4,
+        "clip_range": 0.18,
+    },
+}
+SB3_LEARNERS = ("sb3-a2c", "sb3-ppo", "sb3-a2c-zoo", "sb3-ppo-zoo")
+
+
+def normalizer_path(model_path: Path) -> Path:
+    """Where an SB3 model's VecNormalize statistics are saved beside it."""
+    return model_path.with_suffix(".vecnormalize.pkl")
+
+
 class SB3Policy:
-    """A Stable-Baselines3 model behind the ``act(obs, deterministic)`` interface."""
+    """A Stable-Baselines3 model behind the ``act(obs, deterministic)`` interface, its inputs
+    normalised by the VecNormalize statistics saved beside it, if any."""
 
     batched = True
 
     def __init__(self, path: str) -> None:
+        import pickle
+
         from stable_baselines3 import A2C, PPO
 
         algo = A2C if Path(path).name.startswith("sb3-a2c") else PPO
         self.model = algo.load(path, device="cpu")
+        self.normalizer = None
+        if normalizer_path(Path(path)).is_file():
+            with normalizer_path(Path(path)).open("rb") as file:
+                self.normalizer = pickle.load(file)  # our own bench's file
 
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        if self.normalizer is not None:
+            obs = self.normalizer.normalize_obs(obs)
         action, _ = self.model.predict(obs, deterministic=deterministic)
         return np.clip(action, -1.0, 1.0)
 
@@ -146,11 +193,10 @@ def train_ours(run: Run, algo: str, envs: gym.vector.VectorEnv, args: argparse.N
         algo,
         make_config(
             algo,
-            **{
-                **agent_sim.settings.get(algo, {}),
-                **args.settings.get(algo, {}),
-                "num_envs": args.num_envs,
-            },
+            **merge_settings(
+                agent_sim.settings.get(algo, {}),
+                {**args.settings.get(algo, {}), "num_envs": args.num_envs},
+            ),
         ),
         seed=args.seed,
         observation_bounds=agent_sim.observation_bounds,
@@ -178,19 +224,36 @@ def train_ours(run: Run, algo: str, envs: gym.vector.VectorEnv, args: argparse.N
     return trainer.save_policy(run.folder / f"{run.name}-final.pt")
 
 
-def train_sb3(run: Run, algo: str, args: argparse.Namespace) -> Path:
+def train_sb3(run: Run, learner: str, args: argparse.Namespace) -> Path:
+    """``learner``: one of :data:`SB3_LEARNERS`, SB3's defaults or (``-zoo``) the zoo's."""
     from stable_baselines3 import A2C, PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.utils import get_linear_fn
+    from stable_baselines3.common.vec_env import VecNormalize
 
+    algo, tuned = learner.split("-")[1], learner.endswith("-zoo")
     envs = make_vec_env(
         sim.C172_ENV_ID,
         n_envs=args.num_envs,
         seed=args.seed,
         env_kwargs={"task": TASK, "render_mode": None},
     )
-    model = (A2C if algo == "a2c" else PPO)("MlpPolicy", envs, seed=args.seed, device="cpu")
+    settings = dict(SB3_ZOO_SETTINGS[algo]) if tuned else {}
+    if "linear_learning_rate" in settings:
+        settings["learning_rate"] = get_linear_fn(settings.pop("linear_learning_rate"), 0.0, 1.0)
+    if tuned:
+        envs = VecNormalize(envs, gamma=settings["gamma"])
+    model = (A2C if algo == "a2c" else PPO)(
+        "MlpPolicy", envs, seed=args.seed, device="cpu", **settings
+    )
     clock = Clock()
+
+    def save(path: Path) -> Path:
+        model.save(path.with_suffix(".zip"))
+        if tuned:
+            envs.save(normalizer_path(path.with_suffix(".zip")))
+        return path.with_suffix(".zip")
 
     class Criterion(BaseCallback):
         next_check = args.check_every
@@ -199,19 +262,13 @@ def train_sb3(run: Run, algo: str, args: argparse.Namespace) -> Path:
             if self.num_timesteps < self.next_check:
                 return True
             self.next_check += args.check_every
-
-            def save(path: Path) -> Path:
-                model.save(path.with_suffix(".zip"))
-                return path.with_suffix(".zip")
-
             met = check(run, clock, self.num_timesteps, save, args.eval_workers)
             return not met or args.full_budget
 
     model.learn(args.budget, callback=Criterion())
     run.train_s, run.steps = clock.elapsed(), model.num_timesteps
     envs.close()
-    model.save(run.folder / f"{run.name}-final.zip")
-    return run.folder / f"{run.name}-final.zip"
+    return save(run.folder / f"{run.name}-final")
 
 
 @contextlib.contextmanager
@@ -259,11 +316,15 @@ def settings_overrides(
     """``--a2c-set`` / ``--ppo-set`` as ``{algo: settings}``, each checked by make_config."""
     settings = {}
     for algo in ("a2c", "ppo"):
+        flag = f"--{algo}-set"
         try:
-            settings[algo] = parse_overrides(getattr(args, f"{algo}_set"))
+            settings[algo] = parse_overrides(getattr(args, f"{algo}_set"), flag)
+        except ValueError as exc:
+            parser.error(str(exc))
+        try:
             make_config(algo, **settings[algo])
         except (ValueError, TypeError) as exc:
-            parser.error(f"--{algo}-set: {exc}")
+            parser.error(f"{flag}: {exc}")
     return settings
 
 
@@ -283,7 +344,10 @@ def main() -> None:
         "--num-envs", type=int, default=16, help="envs per run (an even number: two bridges)"
     )
     parser.add_argument(
-        "--runs", nargs="+", default=["ours-a2c", "ours-ppo", "ours-ppo-bus", "sb3-a2c", "sb3-ppo"]
+        "--runs",
+        nargs="+",
+        default=["ours-a2c", "ours-ppo", "ours-ppo-bus", "sb3-a2c", "sb3-ppo"],
+        choices=["ours-a2c", "ours-ppo", "ours-ppo-bus", *SB3_LEARNERS],
     )
     add_settings_arguments(parser)
     args = parser.parse_args()
@@ -304,7 +368,7 @@ def main() -> None:
             finals[name] = train_ours(run, name.removeprefix("ours-"), envs, args)
             envs.close()
         else:
-            finals[name] = train_sb3(run, name.removeprefix("sb3-"), args)
+            finals[name] = train_sb3(run, name, args)
         runs.append(run)
     console = Console(width=200)
     table = Table(

@@ -51,7 +51,14 @@ from agent.agent_sims import AGENT_SIMS, parse_agent_sim
 from agent.governor import GovernedVectorEnv
 from agent.plots import plot_training
 from agent.residual import ResidualVectorEnv
-from agent.trainer import ALGORITHMS, Trainer, load_checkpoint, make_config, parse_overrides
+from agent.trainer import (
+    ALGORITHMS,
+    Trainer,
+    load_checkpoint,
+    make_config,
+    merge_settings,
+    parse_overrides,
+)
 from bridge.client import RemoteVectorEnv
 from bridge.embedded import embedded_router
 from bridge.options import add_bus_arguments, bus_argv, open_bus_session, stop_on_signals
@@ -194,7 +201,7 @@ def build(
             raise ValueError(
                 f"{agent_sim.name} learns with {list(agent_sim.algos)}, not {args.algo}"
             )
-        overrides = {**agent_sim.settings.get(args.algo, {}), **parse_overrides(args.set)}
+        overrides = merge_settings(agent_sim.settings.get(args.algo, {}), parse_overrides(args.set))
         if args.num_envs is not None:
             overrides["num_envs"] = args.num_envs
         config = make_config(args.algo, **overrides)
