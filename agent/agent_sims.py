@@ -230,10 +230,13 @@ C172_ON_POLICY_SETTINGS: dict[str, Any] = {
     "anneal_lr": True,
     "network": {"state_dependent_std": False},
 }
-# A2C also clips each network apart (one joint clip let the critic's growing error set the
-# clipped norm) and steps at 1e-3 instead of the default 7e-4.
+# A2C clips each network apart (one joint clip let the critic's growing error set the clipped
+# norm) and steps at a constant 1e-3: annealed, 3 of 10 seeds froze below the criterion, where
+# at a constant rate all 10 met it and 4 lost it again (``skybridge agent train --eval-every``
+# keeps the best policy of a run).
 C172_A2C_SETTINGS: dict[str, Any] = {
     **C172_ON_POLICY_SETTINGS,
+    "anneal_lr": False,
     "learning_rate": 1e-3,
     "clip_each_network": True,
 }

@@ -2,25 +2,31 @@
 then the env's throughput.
 
 Training: REINFORCE with a baseline, one-step actor-critic, actor-critic with GAE and PPO,
-each with its shipped settings and budget (agent.agent_sims: DRONE_SETTINGS, DRONE_STEPS), seed 0,
-on the numpy batch with a random platform and spawn, one thread; the wall time is the whole
-``Trainer.train`` call. Evaluation: 1000 seeded episodes (seeds 1000000..1000999, none of them
-seen in training: training resets draw from seeds 0.. of the batch's generators), random
-platform and spawn, deterministic actions. Seed 000 reports REINFORCE 55 %, actor-critic 68 %,
-GAE failed, PPO 76 % (its README and blog; its own evaluation episodes, not these).
+each with its shipped settings and budget (agent.agent_sims: DRONE_SETTINGS, DRONE_STEPS), seed
+0 (or seeds 0 .. N-1), on the numpy batch with a random platform and spawn, one thread; the
+wall time is the whole ``Trainer.train`` call. Evaluation: 1000 seeded episodes (seeds
+1000000..1000999, none of them seen in training: training resets draw from small seeds of the
+batch's generators), random platform and spawn, deterministic actions. Seed 000 reports
+REINFORCE 55 %, actor-critic 68 %, GAE failed, PPO 76 % (its README and blog; its own
+evaluation episodes, not these).
 
 Throughput: the numpy batch (``gymnasium.make_vec``, N = 1024) and one drone, both the raw
 :class:`sim.drone.DroneEnv` and ``gymnasium.make("skybridge/Drone-v0")`` with its default
 wrappers (order enforcing, env checker), on the same uniform random thruster bits; the seed's
 JSON socket server manages about 300-1000 steps/s.
 
+With ``--seeds N`` each algorithm trains on seeds 0 .. N-1 (``--workers`` at once, one core
+each) and the table gives the spread of the landing rate over them.
+
     python bench/drone.py [--algos ppo gae ac reinforce] [--steps-scale 1.0] [--episodes 1000]
+        [--seeds 1] [--workers 1]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import time
 from pathlib import Path
 
@@ -43,17 +49,29 @@ TIME_LIMIT_S = 15 * 60
 EVAL_SEED = 1_000_000
 
 
-def train_and_evaluate(algo: str, scale: float, episodes: int, out: Path) -> dict:
+def train_and_evaluate(job: tuple[str, int, float, int, Path]) -> dict:
+    """One algorithm trained on one seed (in a worker process) and its landings."""
+    algo, seed, scale, episodes, out = job
+    torch.set_num_threads(1)
     drone = AGENT_SIMS["drone"]
     config = make_config(algo, **drone.settings[algo])
     steps = max(config.batch_size, round(drone.steps[algo] * scale))
-    trainer = Trainer(drone.make_envs(drone.train_variant, config.num_envs), algo, config, seed=0)
+    envs = drone.make_envs(drone.train_variant, config.num_envs)
+    trainer = Trainer(envs, algo, config, seed=seed)
     start = time.perf_counter()
     trainer.train(steps)
     wall = time.perf_counter() - start
-    policy = load_policy(trainer.save_policy(out / f"drone-{algo}.pt", name=f"drone-{algo}"))
+    name = f"drone-{algo}" if seed == 0 else f"drone-{algo}-seed{seed}"
+    policy = load_policy(trainer.save_policy(out / f"{name}.pt", name=name))
     report = evaluate_landing(policy, episodes, EVAL_SEED)
-    return {"algo": algo, "steps": trainer.global_step, "train_s": wall, **report.to_json()}
+    print(f"  {algo} seed {seed}: {report.landed_pct:.1f} % landed, {wall:.0f} s", flush=True)
+    return {
+        "algo": algo,
+        "seed": seed,
+        "steps": trainer.global_step,
+        "train_s": wall,
+        **report.to_json(),
+    }
 
 
 def throughput(seconds: float) -> dict[str, float]:
@@ -91,26 +109,46 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--seconds", type=float, default=3.0, help="per throughput figure")
     parser.add_argument("--out", type=Path, default=Path("runs/bench-drone"))
+    parser.add_argument("--seeds", type=int, default=1, help="training seeds 0 .. N-1 per algo")
+    parser.add_argument("--workers", type=int, default=1, help="runs training at once")
     args = parser.parse_args()
+    if min(args.seeds, args.workers, args.episodes) < 1:
+        parser.error("--seeds, --workers and --episodes must be >= 1")
+    unknown = sorted(set(args.algos) - set(TARGETS))
+    if unknown:
+        parser.error(f"unknown algos {unknown}; the drone learns {sorted(TARGETS)}")
     torch.set_num_threads(1)
-    console = Console(width=120)
-    results = []
-    for algo in args.algos:
-        console.print(f"training {algo} ...")
-        results.append(train_and_evaluate(algo, args.steps_scale, args.episodes, args.out))
-    table = Table(title=f"landing success, {args.episodes} seeded episodes, random platform+spawn")
-    for column in ("algo", "seed 000", "landed", "target", "met", "train steps", "train wall"):
+    console = Console(width=140)
+    jobs = [
+        (algo, seed, args.steps_scale, args.episodes, args.out)
+        for algo in args.algos
+        for seed in range(args.seeds)
+    ]
+    console.print(f"training {len(jobs)} runs ({args.seeds} seeds each), {args.workers} at once")
+    with multiprocessing.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
+        results = pool.map(train_and_evaluate, jobs)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "bench.json").write_text(json.dumps({"results": results}))
+    table = Table(
+        title=f"landing success, {args.episodes} seeded episodes, random platform+spawn, "
+        f"training seeds 0..{args.seeds - 1}"
+    )
+    columns = ("algo", "seed 000", "landed: median [min, max]", "per seed", "target")
+    for column in (*columns, "seeds met", "train steps", "train wall: median"):
         table.add_column(column, justify="right")
-    for r in results:
-        met = r["landed_pct"] >= TARGETS[r["algo"]] and r["train_s"] <= TIME_LIMIT_S
+    for algo in args.algos:
+        mine = [r for r in results if r["algo"] == algo]
+        landed = np.array([r["landed_pct"] for r in mine])
+        met = sum(r["landed_pct"] >= TARGETS[algo] and r["train_s"] <= TIME_LIMIT_S for r in mine)
         table.add_row(
-            r["algo"],
-            SEED_FIGURES[r["algo"]],
-            f"{r['landed_pct']:.1f} %",
-            f">= {TARGETS[r['algo']]:.0f} %, <= 15 min",
-            "yes" if met else "no",
-            f"{r['steps']:,}",
-            f"{r['train_s']:.0f} s",
+            algo,
+            SEED_FIGURES[algo],
+            f"{np.median(landed):.1f} % [{landed.min():.1f}, {landed.max():.1f}]",
+            " ".join(f"{x:.1f}" for x in landed),
+            f">= {TARGETS[algo]:.0f} %, <= 15 min",
+            f"{met} of {len(mine)}",
+            f"{mine[0]['steps']:,}",
+            f"{np.median([r['train_s'] for r in mine]):.0f} s",
         )
     console.print(table)
     speed = throughput(args.seconds)
@@ -120,7 +158,6 @@ def main() -> None:
         f"batch / single raw: {speed['batch N=1024'] / speed['single, DroneEnv (raw)']:.0f}x; "
         "seed 000's socket server: about 300-1000 steps/s"
     )
-    args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "bench.json").write_text(json.dumps({"results": results, "throughput": speed}))
 
 

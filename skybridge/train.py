@@ -14,7 +14,9 @@ Writes into the run folder (default ``runs/train-<algo>-<time>``):
   (MADDPG's checkpoint leaves out its replay buffer, which a resumed run refills);
 * ``policy.pt``: the actor and its normaliser, for ``agent fly`` / ``agent eval`` /
   :func:`agent.load_policy`;
-* ``curves.png`` and ``history.json``: return, time in band and losses per update.
+* ``curves.png`` and ``history.json``: return, time in band and losses per update;
+* with ``--eval-every STEPS`` (the C172): ``best.pt``, the best of the deterministic policy's
+  evaluations in S1 every STEPS steps, and ``evaluations.json``, every evaluation.
 
 Each update's figures are published on the bus as ``TrainingMetrics`` on
 ``<prefix>/agent/<name>/metrics``.
@@ -48,8 +50,10 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from agent import maddpg
 from agent.agent_sims import AGENT_SIMS, parse_agent_sim
+from agent.evaluation import SCENARIOS, PolicySpec, evaluate
 from agent.governor import GovernedVectorEnv
 from agent.plots import plot_training
+from agent.policy import load_policy
 from agent.residual import ResidualVectorEnv
 from agent.trainer import (
     ALGORITHMS,
@@ -74,6 +78,60 @@ from skybridge.console import error
 
 CHECKPOINT_NAME = "checkpoint.pt"
 POLICY_NAME = "policy.pt"
+BEST_POLICY_NAME = "best.pt"
+EVALUATIONS_NAME = "evaluations.json"
+EVALUATED_SIMS = ("c172", "c172-residual")  # their policies fly S1 for --eval-every
+
+
+@dataclasses.dataclass
+class BestPolicy:
+    """Every ``every`` steps the deterministic policy flies ``episodes`` seeded S1 episodes (seeds
+    0 ..), and the best so far is kept as ``folder / BEST_POLICY_NAME``: fewest crashes, then
+    most time in band, as Stable-Baselines3's ``EvalCallback`` keeps its best model. Every
+    evaluation is appended to ``folder / EVALUATIONS_NAME``, from which a resumed run goes on."""
+
+    folder: Path
+    every: int
+    episodes: int
+    metadata: dict[str, Any]
+    evaluations: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        path = self.folder / EVALUATIONS_NAME
+        if path.is_file():  # a resumed run keeps the best of its first part
+            self.evaluations = json.loads(path.read_text())
+
+    @staticmethod
+    def score(evaluation: dict[str, Any]) -> tuple[int, float]:
+        return -evaluation["crashes"], evaluation["in_band_pct"]
+
+    def due(self, global_step: int) -> bool:
+        done = self.evaluations[-1]["global_step"] // self.every if self.evaluations else 0
+        return global_step // self.every > done
+
+    def __call__(self, trainer: Trainer) -> dict[str, Any]:
+        """Evaluate ``trainer``'s policy now; the evaluation's record."""
+        path = trainer.save_policy(self.folder / "evaluated.pt", **self.metadata)
+        figures = evaluate(
+            PolicySpec("file", str(path)),
+            SCENARIOS["S1"],
+            range(self.episodes),
+            workers=1,
+            loader=load_policy,
+        ).figures
+        record = {
+            "global_step": trainer.global_step,
+            "crashes": figures.crashes,
+            "in_band_pct": figures.in_band_pct,
+        }
+        record["best"] = all(self.score(record) > self.score(e) for e in self.evaluations)
+        if record["best"]:
+            path.replace(self.folder / BEST_POLICY_NAME)
+        else:
+            path.unlink()
+        self.evaluations.append(record)
+        (self.folder / EVALUATIONS_NAME).write_text(json.dumps(self.evaluations))
+        return record
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -145,6 +203,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="PATH",
         help=f"also write the final policy here (as DIR/{POLICY_NAME}), e.g. "
         "agent/policies/c172.pt",
+    )
+    parser.add_argument(
+        "--eval-every",
+        type=int,
+        default=None,
+        metavar="STEPS",
+        help=f"c172: every STEPS steps fly the deterministic policy in S1 and keep the best as "
+        f"DIR/{BEST_POLICY_NAME} (fewest crashes, then most time in band)",
+    )
+    parser.add_argument(
+        "--eval-episodes",
+        type=int,
+        default=20,
+        metavar="N",
+        help="seeded S1 episodes (seeds 0 .. N-1) per --eval-every evaluation (default 20)",
     )
     parser.add_argument("--name", default="trainer", help="agent name on the bus")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -243,6 +316,10 @@ def run(args: argparse.Namespace) -> int:
         return error(console, "--resume needs --run-dir")
     if (args.steps is not None and args.steps < 1) or args.checkpoint_every < 1:
         return error(console, "--steps and --checkpoint-every must be >= 1")
+    if (args.eval_every is not None and args.eval_every < 1) or args.eval_episodes < 1:
+        return error(console, "--eval-every and --eval-episodes must be >= 1")
+    if args.eval_every is not None and args.sim.partition(":")[0] not in EVALUATED_SIMS:
+        return error(console, f"--eval-every flies S1: it is for {list(EVALUATED_SIMS)}")
     args.run_dir = args.run_dir or Path("runs") / time.strftime(f"train-{args.algo}-%Y%m%d-%H%M%S")
     torch.set_num_threads(1)  # small networks: threads only contend with the sims
 
@@ -275,6 +352,11 @@ def run(args: argparse.Namespace) -> int:
         stop = threading.Event()
         stack.callback(stop_on_signals(stop))
         checkpoint = args.run_dir / CHECKPOINT_NAME
+        metadata = policy_metadata(args.sim, trainer)
+        best = None
+        if args.eval_every is not None:
+            args.run_dir.mkdir(parents=True, exist_ok=True)
+            best = BestPolicy(args.run_dir, args.eval_every, args.eval_episodes, metadata)
         where = "over the bus" if args.remote else "in-process"
         console.print(
             f"training {trainer.algo} on {args.sim} {where}, {trainer.config.num_envs} envs, "
@@ -298,15 +380,16 @@ def run(args: argparse.Namespace) -> int:
                 progress.update(bar, completed=record["global_step"], figures=describe(record))
                 if record["update"] % args.checkpoint_every == 0:
                     trainer.save_checkpoint(checkpoint)
+                if best is not None and best.due(record["global_step"]):
+                    figures = best(trainer)
+                    console.print(
+                        f"step {figures['global_step']:,}: S1 {figures['crashes']} crashes, "
+                        f"{figures['in_band_pct']:.1f} % in band"
+                        + (f" (best so far: {BEST_POLICY_NAME})" if figures["best"] else "")
+                    )
 
             trainer.train(args.steps, on_update, should_stop=stop.is_set)
         trainer.save_checkpoint(checkpoint)
-        metadata = {"name": f"{args.sim}-{trainer.algo}"}
-        envs = getattr(trainer, "envs", None)
-        if isinstance(envs, GovernedVectorEnv):
-            metadata["governor"] = dataclasses.asdict(envs.governor.config)
-        if isinstance(envs, ResidualVectorEnv):
-            metadata["residual"] = dataclasses.asdict(envs.config)
         policy = trainer.save_policy(args.run_dir / POLICY_NAME, **metadata)
         if args.export is not None:
             trainer.save_policy(args.export, **metadata)
@@ -321,6 +404,18 @@ def run(args: argparse.Namespace) -> int:
         )
     console.print(f"policy {policy}, curves {curves}, checkpoint {checkpoint}")
     return 0
+
+
+def policy_metadata(sim_name: str, trainer: Any) -> dict[str, Any]:
+    """What a policy file carries besides its networks: its name, and the governor or residual
+    it flies behind."""
+    metadata: dict[str, Any] = {"name": f"{sim_name}-{trainer.algo}"}
+    envs = getattr(trainer, "envs", None)
+    if isinstance(envs, GovernedVectorEnv):
+        metadata["governor"] = dataclasses.asdict(envs.governor.config)
+    if isinstance(envs, ResidualVectorEnv):
+        metadata["residual"] = dataclasses.asdict(envs.config)
+    return metadata
 
 
 def describe(record: dict[str, Any]) -> str:

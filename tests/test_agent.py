@@ -13,6 +13,7 @@ from agent.agent_sims import (
     AGENT_SIMS,
     C172_A2C_SETTINGS,
     C172_OBSERVATION_BOUNDS,
+    C172_ON_POLICY_SETTINGS,
     C172_PROGRESS_ALTITUDE_FT,
     C172_PROGRESS_CAP,
     C172_PROGRESS_HEADING_DEG,
@@ -23,7 +24,7 @@ from agent.networks import ActorCritic, NetworkConfig
 from agent.normalization import ReturnScaler, RunningNormalizer
 from agent.onpolicy import OnPolicyConfig, Rollout, gae, smoothness_penalty
 from agent.policy import load_policy
-from agent.trainer import Trainer, make_config
+from agent.trainer import Trainer, make_config, merge_settings
 from sim.c172 import OBSERVATION_INDEX
 from sim.flight import fly_batch
 
@@ -172,16 +173,10 @@ def test_a2c_learns_the_seed_tasks_heading_hold_on_every_seed_tried(tmp_path, se
 @pytest.mark.parametrize(
     ("algo", "settings"),
     [
-        ("ppo", {"minibatch_size": 16, "epochs": 2}),
-        # A2C's fix of docs/agent.md: the return scaler's statistics travel with the checkpoint.
-        (
-            "a2c",
-            {
-                "scale_returns": True,
-                "clip_each_network": True,
-                "network": {"state_dependent_std": False},
-            },
-        ),
+        # The C172's settings (docs/agent.md, "A2C on every seed"): the return scaler's
+        # statistics travel with the checkpoint and the annealed learning rate resumes with it.
+        ("ppo", {**C172_ON_POLICY_SETTINGS, "minibatch_size": 16, "epochs": 2}),
+        ("a2c", C172_A2C_SETTINGS),
     ],
 )
 def test_checkpoints_restore_every_state_bit_for_bit_and_resume_deterministically(
@@ -228,6 +223,15 @@ def test_checkpoints_restore_every_state_bit_for_bit_and_resume_deterministicall
         torch.equal(a, b) for a, b in zip(first, restored.model.parameters(), strict=True)
     )
     envs.close()
+
+
+def test_settings_overrides_merge_nested_settings_key_by_key():
+    overrides = {"network": {"hidden": [32, 32]}, "learning_rate": 3e-4}
+    config = make_config("a2c", **merge_settings(C172_A2C_SETTINGS, overrides))
+    assert config.network.hidden == (32, 32)
+    assert not config.network.state_dependent_std  # the C172's, kept under the override
+    assert (config.learning_rate, config.clip_each_network) == (3e-4, True)
+    assert C172_A2C_SETTINGS["network"] == {"state_dependent_std": False}  # not modified
 
 
 def test_the_return_scaler_divides_by_the_running_std_of_the_discounted_return():

@@ -14,10 +14,12 @@ import threading
 from pathlib import Path
 
 import pytest
+import torch
 
 from agent.agent_sims import AGENT_SIMS
+from agent.evaluation import SCENARIOS, PolicySpec, evaluate
 from agent.governor import GovernedPolicy
-from agent.policy import SHIPPED_C172_POLICY, load_policy
+from agent.policy import POLICY_FORMAT, SHIPPED_C172_POLICY, load_policy
 from agent.residual import ResidualPolicy
 from agent.save_util import load_file
 from agent.trainer import CHECKPOINT_FORMAT
@@ -153,6 +155,47 @@ def test_train_checkpoints_on_sigterm_and_resumes_the_step_count(tmp_path, route
     final = load_file(checkpoint, CHECKPOINT_FORMAT)
     assert final["global_step"] == budget
     assert final["history"][: len(stopped["history"])] == stopped["history"]
+
+
+def test_train_keeps_its_best_evaluated_policy_and_evaluating_changes_no_training_bit(
+    tmp_path, router_endpoint
+):
+    def train(name: str, *extra: str) -> Path:
+        argv = ["agent", "train", "--sim", "c172", "--algo", "a2c", "--steps", "96", "--seed", "3"]
+        argv += ["--num-envs", "2", "--run-dir", str(tmp_path / name), "--quiet", *extra]
+        assert main([*argv, "--connect", router_endpoint]) == 0
+        return tmp_path / name
+
+    plain = train("plain")
+    evaluated = train("evaluated", "--eval-every", "32", "--eval-episodes", "1")
+    evaluations = json.loads((evaluated / "evaluations.json").read_text())
+    assert [e["global_step"] for e in evaluations] == [32, 64, 96]  # 16 steps an update
+
+    def score(e: dict) -> tuple[int, float]:
+        return -e["crashes"], e["in_band_pct"]
+
+    for k, e in enumerate(evaluations):  # the best: strictly better than every one before it
+        assert e["best"] == all(score(e) > score(before) for before in evaluations[:k])
+    best = [e for e in evaluations if e["best"]][-1]
+    # best.pt is that evaluation's policy: flown again, the same figures.
+    figures = evaluate(
+        PolicySpec("file", str(evaluated / "best.pt")),
+        SCENARIOS["S1"],
+        [0],
+        workers=1,
+        loader=load_policy,
+    ).figures
+    assert (figures.crashes, figures.in_band_pct) == (best["crashes"], best["in_band_pct"])
+    assert isinstance(load_policy(evaluated / "best.pt"), GovernedPolicy)  # as policy.pt flies
+    before, after = (load_file(run / "policy.pt", POLICY_FORMAT) for run in (plain, evaluated))
+    for key, tensor in before["actor"].items():
+        assert torch.equal(tensor, after["actor"][key]), key
+
+
+def test_train_refuses_evaluations_for_a_sim_without_s1(tmp_path, capsys):
+    argv = ["agent", "train", "--sim", "drone", "--eval-every", "100", "--run-dir", str(tmp_path)]
+    assert main(argv) == 2
+    assert "--eval-every flies S1" in capsys.readouterr().err
 
 
 def test_train_over_the_bus_publishes_metrics(tmp_path, router_endpoint, hosted):
