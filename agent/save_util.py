@@ -1,25 +1,27 @@
 """Reading and writing Skybridge's torch files (policies and checkpoints), in one place, as
-Stable-Baselines3's ``common/save_util.py`` keeps its own: an atomic write, and a safe load
+Stable-Baselines3's ``common/save_util.py`` keeps its own: atomic writes, and a safe load
 (``weights_only=True``: no pickled code runs) that checks the file's format string."""
 
 from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import torch
 
 
-def atomic_save(state: dict[str, Any], path: str | Path) -> Path:
-    """``torch.save`` to ``path`` so that a crash leaves either the old file or the new one."""
+def _atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
+    """``write`` into a temporary file beside ``path``, synced, then renamed over ``path``: a
+    crash leaves either the old file or the new one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as file:
-            torch.save(state, file)
+            write(file)
             file.flush()
             os.fsync(file.fileno())
         os.replace(tmp, path)
@@ -27,6 +29,16 @@ def atomic_save(state: dict[str, Any], path: str | Path) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def atomic_save(state: dict[str, Any], path: str | Path) -> Path:
+    """``torch.save`` to ``path`` so that a crash leaves either the old file or the new one."""
+    return _atomic_write(path, lambda file: torch.save(state, file))
+
+
+def atomic_write_text(text: str, path: str | Path) -> Path:
+    """``path.write_text(text)`` so that a crash leaves either the old file or the new one."""
+    return _atomic_write(path, lambda file: file.write(text.encode()))
 
 
 def load_file(path: str | Path, expected_format: str | tuple[str, ...]) -> dict[str, Any]:

@@ -55,6 +55,7 @@ from agent.governor import GovernedVectorEnv
 from agent.plots import plot_training
 from agent.policy import load_policy
 from agent.residual import ResidualVectorEnv
+from agent.save_util import atomic_write_text
 from agent.trainer import (
     ALGORITHMS,
     Trainer,
@@ -125,12 +126,12 @@ class BestPolicy:
             "in_band_pct": figures.in_band_pct,
         }
         record["best"] = all(self.score(record) > self.score(e) for e in self.evaluations)
+        self.evaluations.append(record)
+        atomic_write_text(json.dumps(self.evaluations), self.folder / EVALUATIONS_NAME)
         if record["best"]:
             path.replace(self.folder / BEST_POLICY_NAME)
         else:
             path.unlink()
-        self.evaluations.append(record)
-        (self.folder / EVALUATIONS_NAME).write_text(json.dumps(self.evaluations))
         return record
 
 
