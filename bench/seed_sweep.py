@@ -142,7 +142,7 @@ def interval_text(figure: dict[str, Any] | None, spec: str) -> str:
 
 
 def plot_curves(runs: list[dict[str, Any]], path: Path) -> None:
-    fig, ax = plt.subplots(figsize=(9, 5))
+    fig, ax = plt.subplots(figsize=(12, 5))
     for learner in dict.fromkeys(r["learner"] for r in runs):
         mine = [r for r in runs if r["learner"] == learner and r["checks"]]
         steps = sorted({c[0] for r in mine for c in r["checks"]})
@@ -152,13 +152,14 @@ def plot_curves(runs: list[dict[str, Any]], path: Path) -> None:
              for r in mine]
         )  # fmt: skip
         low, median, high = np.percentile(table, [25, 50, 75], axis=0)
-        (line,) = ax.plot(steps, median, label=f"{learner} (median of {len(mine)} seeds)")
+        seeds = f"median of {len(mine)} seeds" if len(mine) > 1 else "1 seed"
+        (line,) = ax.plot(steps, median, label=f"{learner} ({seeds})")
         ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2)
     ax.axhline(train_c172.CRITERION_IN_BAND_PCT, color="grey", linestyle="--", linewidth=0.8)
     ax.set_xlabel("environment steps")
     ax.set_ylabel("time in band over 20 S1 episodes [%]")
     ax.set_ylim(0, 100)
-    ax.legend(loc="lower right")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
