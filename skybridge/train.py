@@ -97,10 +97,12 @@ class BestPolicy:
     metadata: dict[str, Any]
     evaluations: list[dict[str, Any]] = dataclasses.field(default_factory=list)
 
-    def __post_init__(self) -> None:
-        path = self.folder / EVALUATIONS_NAME
-        if path.is_file():  # a resumed run keeps the best of its first part
-            self.evaluations = json.loads(path.read_text())
+    @classmethod
+    def resumed(cls, folder: Path, every: int, episodes: int, metadata: dict[str, Any]):
+        """Going on from ``folder``'s evaluations: the best of the run's first part stays."""
+        path = folder / EVALUATIONS_NAME
+        evaluations = json.loads(path.read_text()) if path.is_file() else []
+        return cls(folder, every, episodes, metadata, evaluations)
 
     @staticmethod
     def score(evaluation: dict[str, Any]) -> tuple[int, float]:
@@ -357,7 +359,8 @@ def run(args: argparse.Namespace) -> int:
         best = None
         if args.eval_every is not None:
             args.run_dir.mkdir(parents=True, exist_ok=True)
-            best = BestPolicy(args.run_dir, args.eval_every, args.eval_episodes, metadata)
+            make = BestPolicy.resumed if args.resume else BestPolicy
+            best = make(args.run_dir, args.eval_every, args.eval_episodes, metadata)
         where = "over the bus" if args.remote else "in-process"
         console.print(
             f"training {trainer.algo} on {args.sim} {where}, {trainer.config.num_envs} envs, "

@@ -190,6 +190,12 @@ def test_train_keeps_its_best_evaluated_policy_and_evaluating_changes_no_trainin
     before, after = (load_file(run / "policy.pt", POLICY_FORMAT) for run in (plain, evaluated))
     for key, tensor in before["actor"].items():
         assert torch.equal(tensor, after["actor"][key]), key
+    # A resumed run goes on from its evaluations: a new best must beat the first part's.
+    train("evaluated", "--resume", "--steps", "128", "--eval-every", "32", "--eval-episodes", "1")
+    resumed = json.loads((evaluated / "evaluations.json").read_text())
+    assert resumed[:3] == evaluations
+    assert resumed[3]["global_step"] == 128
+    assert resumed[3]["best"] == all(score(resumed[3]) > score(e) for e in evaluations)
 
 
 def test_train_refuses_evaluations_for_a_sim_without_s1(tmp_path, capsys):
