@@ -50,12 +50,10 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from agent import maddpg
 from agent.agent_sims import AGENT_SIMS, parse_agent_sim
-from agent.evaluation import SCENARIOS, PolicySpec, evaluate
+from agent.best_policy import BEST_POLICY_NAME, BestPolicy
 from agent.governor import GovernedVectorEnv
 from agent.plots import plot_training
-from agent.policy import load_policy
 from agent.residual import ResidualVectorEnv
-from agent.save_util import atomic_write_text
 from agent.trainer import (
     ALGORITHMS,
     Trainer,
@@ -79,62 +77,7 @@ from skybridge.console import error
 
 CHECKPOINT_NAME = "checkpoint.pt"
 POLICY_NAME = "policy.pt"
-BEST_POLICY_NAME = "best.pt"
-EVALUATIONS_NAME = "evaluations.json"
 EVALUATED_SIMS = ("c172", "c172-residual")  # their policies fly S1 for --eval-every
-
-
-@dataclasses.dataclass
-class BestPolicy:
-    """Every ``every`` steps the deterministic policy flies ``episodes`` seeded S1 episodes (seeds
-    0 ..), and the best so far is kept as ``folder / BEST_POLICY_NAME``: fewest crashes, then
-    most time in band, as Stable-Baselines3's ``EvalCallback`` keeps its best model. Every
-    evaluation is appended to ``folder / EVALUATIONS_NAME``, from which a resumed run goes on."""
-
-    folder: Path
-    every: int
-    episodes: int
-    metadata: dict[str, Any]
-    evaluations: list[dict[str, Any]] = dataclasses.field(default_factory=list)
-
-    @classmethod
-    def resumed(cls, folder: Path, every: int, episodes: int, metadata: dict[str, Any]):
-        """Going on from ``folder``'s evaluations: the best of the run's first part stays."""
-        path = folder / EVALUATIONS_NAME
-        evaluations = json.loads(path.read_text()) if path.is_file() else []
-        return cls(folder, every, episodes, metadata, evaluations)
-
-    @staticmethod
-    def score(evaluation: dict[str, Any]) -> tuple[int, float]:
-        return -evaluation["crashes"], evaluation["in_band_pct"]
-
-    def due(self, global_step: int) -> bool:
-        done = self.evaluations[-1]["global_step"] // self.every if self.evaluations else 0
-        return global_step // self.every > done
-
-    def __call__(self, trainer: Trainer) -> dict[str, Any]:
-        """Evaluate ``trainer``'s policy now; the evaluation's record."""
-        path = trainer.save_policy(self.folder / "evaluated.pt", **self.metadata)
-        figures = evaluate(
-            PolicySpec("file", str(path)),
-            SCENARIOS["S1"],
-            range(self.episodes),
-            workers=1,
-            loader=load_policy,
-        ).figures
-        record = {
-            "global_step": trainer.global_step,
-            "crashes": figures.crashes,
-            "in_band_pct": figures.in_band_pct,
-        }
-        record["best"] = all(self.score(record) > self.score(e) for e in self.evaluations)
-        self.evaluations.append(record)
-        atomic_write_text(json.dumps(self.evaluations), self.folder / EVALUATIONS_NAME)
-        if record["best"]:
-            path.replace(self.folder / BEST_POLICY_NAME)
-        else:
-            path.unlink()
-        return record
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -358,7 +301,6 @@ def run(args: argparse.Namespace) -> int:
         metadata = policy_metadata(args.sim, trainer)
         best = None
         if args.eval_every is not None:
-            args.run_dir.mkdir(parents=True, exist_ok=True)
             make = BestPolicy.resumed if args.resume else BestPolicy
             best = make(args.run_dir, args.eval_every, args.eval_episodes, metadata)
         where = "over the bus" if args.remote else "in-process"

@@ -300,6 +300,8 @@ def test_service_refuses_an_unknown_mode_and_bad_arguments_of_either_mode(monkey
         (["train", "--set", "learning_rat=1"], "unknown ppo settings"),
         (["train", "--set", "oops"], "KEY=JSON"),
         (["train", "--sim", "zeppelin"], "unknown sim"),
+        (["train", "--eval-every", "0"], "--eval-every and --eval-episodes must be >= 1"),
+        (["train", "--eval-episodes", "-1"], "--eval-every and --eval-episodes must be >= 1"),
         (["eval", "--policy", "missing.pt"], "no such file"),
         (["fly", "--policy", "missing.pt"], "no such file"),
     ],
