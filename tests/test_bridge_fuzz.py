@@ -24,6 +24,7 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
+import zenoh
 
 from bridge.mavlink import mavutil
 from bridge.protocol import (
@@ -281,7 +282,9 @@ def test_malformed_ctrl_puts_are_dropped_and_change_nothing(fuzzed):
         seed = endpoint_seed(key)
         label = f"{PER_ENDPOINT} malformed ctrl puts on {key}, seed {seed}"
         before, counts = bridge_state(bridge, client), bridge.diagnostics()
-        publisher = client.declare_publisher(key)
+        # BLOCK, not zenoh's default DROP: under a burst the session's own queue may otherwise drop
+        # a put before it leaves, and the count below is exact.
+        publisher = client.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
         try:
             assert wait_until(lambda p=publisher: p.matching_status.matching), label
             for payload in malformed("ctrl", seed, PER_ENDPOINT):

@@ -7,6 +7,7 @@ import pytest
 from bridge.protocol import Keys, ServiceKeys
 from bridge.session import open_session
 from skybridge.cli import main
+from tests.bus import wait_until
 
 
 def health(router_endpoint: str, token: str, timeout: str = "1") -> int:
@@ -20,9 +21,10 @@ def test_health_passes_while_the_token_lives_and_fails_once_it_is_gone(router_en
         token = session.liveliness().declare_token(key)
         assert health(router_endpoint, key, timeout="10") == 0
         assert capsys.readouterr().out.split() == [key]
-        assert health(router_endpoint, "skybridge/service/*/probe") == 0  # wildcards match
+        assert health(router_endpoint, "skybridge/service/*/probe", timeout="10") == 0  # wildcards
         token.undeclare()
-        assert health(router_endpoint, key) == 1
+        # The undeclaration reaches the router asynchronously: until it has, the token answers.
+        assert wait_until(lambda: health(router_endpoint, key) == 1, timeout=15)
         assert "no liveliness token matches" in capsys.readouterr().err
     finally:
         session.close()
