@@ -6,7 +6,11 @@ Scenarios (:data:`SCENARIOS`), each a task preset of :mod:`sim.tasks` flown on c
   +-45 deg, with airspeed, roll and pitch jitter), calm air, 5 minutes;
 * ``S2``, target steps (``steps``): 8 commanded changes in 10 minutes (heading +-10..180 deg,
   altitude +-200..2000 ft), calm air;
-* ``S3`` (``steps-turbulent``): S2 in moderate Milspec turbulence with a 15 kt wind.
+* ``S3`` (``steps-turbulent``): S2 in moderate Milspec turbulence with a 15 kt wind;
+* the robustness suite (:data:`ROBUST_SCENARIOS`, ``--suite robust``): S1 in severe and
+  extreme turbulence, through a microburst, with reduced elevator or aileron effectiveness,
+  heavy, at the CG limits, with 70 % power or faulty sensors, and larger, faster target steps
+  than S2's (:data:`sim.tasks.ROBUST_TASKS` cites the source of each strength).
 
 Every policy flies the same seeds in every scenario (episode ``k`` resets with seed
 ``first_seed + k``), so the comparison is paired. A policy is anything with
@@ -27,7 +31,8 @@ responses that settled), ``settle_median_s``, ``settle_p90_s``, ``settle_mean_s`
 settled responses; numpy's linear-interpolation percentile), ``altitude_overshoot_ft`` and
 ``heading_overshoot_deg`` (means over all responses), ``max_bank_max_deg`` and
 ``max_bank_mean_deg`` (the maximum and mean of the episodes' ``max_bank_deg``) and
-``smoothness`` (mean over episodes). A figure with nothing to average over is ``None``.
+``smoothness`` (mean over episodes) and ``held_pct`` (% of episodes that held, in tasks without
+target steps). A figure with nothing to average over is ``None``.
 
 Episodes are split into contiguous chunks of at most 10 seeds, the same chunks whatever the
 number of workers (a batched policy sees the same batches), flown in ``workers`` processes (the
@@ -42,7 +47,7 @@ baseline at the scenario's agent rate, a ``"file"`` spec is ``loader(spec.path)`
         loader=load_policy,
         progress=True,
     )
-    Console().print(render_table(suite))
+    Console().print(*render_tables(suite))
     json.dumps(suite.to_json())
 """
 
@@ -71,7 +76,7 @@ from bridge.session import open_session
 from sim.baseline import PIDAutopilot
 from sim.c172 import C172Env
 from sim.flight import EpisodeFigures, Policy, episode_figures, fly_batch, fly_episode
-from sim.tasks import make_task
+from sim.tasks import ROBUST_TASKS, make_task
 
 PolicyLoader = Callable[[str], Policy]
 SMOOTHNESS_TOLERANCE = 0.2  # the policy may be up to 20 % rougher than the baseline
@@ -93,11 +98,37 @@ class Scenario:
         return C172Env(self.task, **self.overrides)
 
 
-SCENARIOS: dict[str, Scenario] = {
+NOMINAL_SCENARIOS: dict[str, Scenario] = {
     "S1": Scenario("S1", "seed task: 164 deg / 6000 ft from random offsets, calm air", "hold"),
     "S2": Scenario("S2", "8 target steps in 10 minutes, calm air", "steps"),
     "S3": Scenario("S3", "S2 in moderate turbulence, 15 kt wind", "steps-turbulent"),
 }
+# The robustness suite: S1 with one off-nominal factor each (sim.tasks.ROBUST_TASKS cites the
+# source of every strength), and larger, faster target changes than S2's.
+_ROBUST_DESCRIPTIONS = {
+    "turbulence-severe": "S1 in severe Milspec turbulence (1e-5), 25 kt wind",
+    "turbulence-extreme": "S1 in extreme Milspec turbulence (1e-6), 30 kt wind",
+    "microburst": "S1 through a microburst: 30 kt head-to-tail, 720 fpm down",
+    "elevator-40": "S1 with the elevator at 40 % effectiveness",
+    "aileron-50": "S1 with the ailerons at 50 % effectiveness",
+    "heavy": "S1 at 2,256 lb (+20 %), CG as loaded",
+    "cg-forward": "S1 at 2,400 lb, CG at the forward limit (38.5 in)",
+    "cg-aft": "S1 at 2,400 lb, CG at the aft limit (47.3 in)",
+    "power-70": "S1 with 70 % of full-throttle power",
+    "sensors": "S1 with sensor noise and 0.2 s of delay",
+    "targets-unseen": "12 target steps of 45-180 deg / 1,000-2,500 ft in 10 minutes",
+}
+ROBUST_SCENARIOS: dict[str, Scenario] = {
+    name: Scenario(name, _ROBUST_DESCRIPTIONS[name], f"robust-{name}") for name in ROBUST_TASKS
+}
+SCENARIOS: dict[str, Scenario] = {**NOMINAL_SCENARIOS, **ROBUST_SCENARIOS}
+SUITES: dict[str, tuple[str, ...]] = {
+    "nominal": tuple(NOMINAL_SCENARIOS),
+    "robust": tuple(ROBUST_SCENARIOS),
+}
+# Where the robustness goal asks the policy for RMS errors this far below the PID's.
+ROBUST_MARGIN_SCENARIOS = ("turbulence-severe", "turbulence-extreme", "elevator-40", "aileron-50")
+ROBUST_MARGIN = 0.2
 
 
 @dataclass(frozen=True)
@@ -138,6 +169,7 @@ class Figures:
     max_bank_max_deg: float
     max_bank_mean_deg: float
     smoothness: float
+    held_pct: float | None
 
 
 @dataclass(frozen=True)
@@ -217,6 +249,7 @@ def aggregate(episodes: Sequence[EpisodeFigures]) -> Figures:
         max_bank_max_deg=float(np.max(max_bank)),
         max_bank_mean_deg=_mean(max_bank),
         smoothness=_mean([e.smoothness for e in episodes]),
+        held_pct=_mean_or_none([100.0 * e.held for e in episodes if e.held is not None]),
     )
 
 
@@ -238,20 +271,33 @@ def _pooled_rms(rms: Sequence[float], steps: np.ndarray) -> float:
 
 
 def acceptance(result: SuiteResult, policy: str, baseline: str = "pid") -> dict[str, bool]:
-    """The issue's bar for ``policy`` against ``baseline``: no crashes in any scenario; in the
-    target-step scenarios (S2, S3) RMS altitude and heading errors no worse than the baseline's;
-    everywhere, smoothness within :data:`SMOOTHNESS_TOLERANCE` of the baseline's or better."""
+    """The bar for ``policy`` against ``baseline``, per scenario flown.
+
+    Everywhere: no crashes. Nominal: in the target-step scenarios (S2, S3) RMS altitude and
+    heading errors no worse than the baseline's, and smoothness within
+    :data:`SMOOTHNESS_TOLERANCE` of the baseline's or better. Robust: where the baseline
+    crashes or fails to hold (``held_pct`` below 100), the policy holds every episode; RMS
+    errors :data:`ROBUST_MARGIN` below the baseline's in :data:`ROBUST_MARGIN_SCENARIOS`, and
+    no worse in the others."""
     checks: dict[str, bool] = {}
     for scenario in result.scenarios:
-        ours = result.results[scenario.name][policy].figures
-        theirs = result.results[scenario.name][baseline].figures
-        checks[f"{scenario.name} no crashes"] = ours.crashes == 0
-        if scenario.name in ("S2", "S3"):
-            checks[f"{scenario.name} altitude RMS"] = ours.altitude_rms_ft <= theirs.altitude_rms_ft
-            checks[f"{scenario.name} heading RMS"] = ours.heading_rms_deg <= theirs.heading_rms_deg
-        checks[f"{scenario.name} smoothness"] = ours.smoothness <= theirs.smoothness * (
-            1.0 + SMOOTHNESS_TOLERANCE
-        )
+        name = scenario.name
+        ours = result.results[name][policy].figures
+        theirs = result.results[name][baseline].figures
+        checks[f"{name} no crashes"] = ours.crashes == 0
+        if name in NOMINAL_SCENARIOS:
+            if name != "S1":
+                checks[f"{name} altitude RMS"] = ours.altitude_rms_ft <= theirs.altitude_rms_ft
+                checks[f"{name} heading RMS"] = ours.heading_rms_deg <= theirs.heading_rms_deg
+            checks[f"{name} smoothness"] = ours.smoothness <= theirs.smoothness * (
+                1.0 + SMOOTHNESS_TOLERANCE
+            )
+            continue
+        if theirs.crashes or (theirs.held_pct is not None and theirs.held_pct < 100.0):
+            checks[f"{name} holds where {baseline} does not"] = ours.held_pct == 100.0
+        factor = 1.0 - ROBUST_MARGIN if name in ROBUST_MARGIN_SCENARIOS else 1.0
+        checks[f"{name} altitude RMS"] = ours.altitude_rms_ft <= factor * theirs.altitude_rms_ft
+        checks[f"{name} heading RMS"] = ours.heading_rms_deg <= factor * theirs.heading_rms_deg
     return checks
 
 
@@ -350,13 +396,25 @@ def _fly_all(
             map
             if workers == 1
             else stack.enter_context(
-                ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+                ProcessPoolExecutor(
+                    workers,
+                    mp_context=multiprocessing.get_context("spawn"),
+                    initializer=_single_threaded,
+                )
             ).map
         )
         for chunk, figures in zip(chunks, mapper(_fly_chunk, chunks), strict=True):
             results.setdefault((chunk.scenario.name, chunk.policy), []).extend(figures)
             advance(len(chunk.seeds))
     return results
+
+
+def _single_threaded() -> None:
+    """A worker's torch runs on one thread: the workers already fill the cores, and more
+    threads per worker only spin against each other (small networks, batches of 10)."""
+    import torch  # only the workers need it: the PID flies without
+
+    torch.set_num_threads(1)
 
 
 @contextmanager
@@ -399,7 +457,7 @@ def evaluate(
 
 def evaluate_suite(
     policy_specs: Mapping[str, PolicySpec],
-    scenarios: Iterable[Scenario] = tuple(SCENARIOS.values()),
+    scenarios: Iterable[Scenario] = tuple(NOMINAL_SCENARIOS.values()),
     episodes: int = 100,
     first_seed: int = 0,
     workers: int = 2,
@@ -411,7 +469,7 @@ def evaluate_suite(
 
     Args:
         policy_specs: name -> policy, in table order, e.g. ``{"policy": ..., "pid": PID_BASELINE}``.
-        scenarios: the scenarios, in table order (default: S1, S2, S3).
+        scenarios: the scenarios, in table order (default: the nominal S1, S2, S3).
         episodes: episodes per policy and scenario.
         first_seed: the first episode's seed.
         workers, loader, progress, router: as for :func:`evaluate`; one pool serves the whole
@@ -451,18 +509,29 @@ _COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("bank max °", "max_bank_max_deg", ".1f"),
     ("bank mean °", "max_bank_mean_deg", ".1f"),
     ("mean |Δu|", "smoothness", ".4f"),
+    ("held %", "held_pct", ".0f"),
 )
 
 
-def render_table(result: SuiteResult) -> Table:
-    """One table: a row per figure, a column per scenario and policy (policies side by side
-    within each scenario), narrow enough for an 80-column terminal."""
+def render_tables(result: SuiteResult, scenarios_per_table: int = 3) -> list[Table]:
+    """Tables of ``scenarios_per_table`` scenarios each: a row per figure, a column per
+    scenario and policy (policies side by side within each scenario), narrow enough for an
+    80-column terminal with two policies."""
     seeds = result.seeds
-    table = Table(title=f"{len(seeds)} episodes per scenario, seeds {seeds[0]}..{seeds[-1]}")
+    title = f"{len(seeds)} episodes per scenario, seeds {seeds[0]}..{seeds[-1]}"
+    scenarios = result.scenarios
+    return [
+        _table(result, scenarios[start : start + scenarios_per_table], title)
+        for start in range(0, len(scenarios), scenarios_per_table)
+    ]
+
+
+def _table(result: SuiteResult, scenarios: Sequence[Scenario], title: str) -> Table:
+    table = Table(title=title)
     table.add_column("figure")
     columns = [
         (scenario.name, name, scenario_result.figures)
-        for scenario in result.scenarios
+        for scenario in scenarios
         for name, scenario_result in result.results[scenario.name].items()
     ]
     for scenario, name, _ in columns:

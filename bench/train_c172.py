@@ -46,7 +46,7 @@ from rich.table import Table
 
 import sim
 from agent.agent_sims import AGENT_SIMS, c172_seed_task_shaping
-from agent.evaluation import SCENARIOS, PolicySpec, evaluate, evaluate_suite, render_table
+from agent.evaluation import SCENARIOS, PolicySpec, evaluate, evaluate_suite, render_tables
 from agent.policy import load_policy
 from agent.trainer import Trainer, make_config, merge_settings, parse_overrides
 from bridge.client import RemoteVectorEnv
@@ -408,7 +408,7 @@ def main() -> None:
         loader=load_any,
         progress=True,
     )
-    console.print(render_table(suite))
+    console.print(*render_tables(suite))
 
 
 if __name__ == "__main__":

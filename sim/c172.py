@@ -45,7 +45,9 @@ terminated, at the task's time limit (``info["truncation_reason"] = "time_limit"
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections import deque
 from collections.abc import Mapping
 from typing import Any
 
@@ -54,6 +56,7 @@ import numpy as np
 
 from sim.fdm import FlightDynamics, InitialState
 from sim.tasks import (
+    Airframe,
     C172Task,
     Target,
     is_finite_number,
@@ -141,6 +144,15 @@ TELEMETRY_PROPERTIES: tuple[str, ...] = (
     "gear/wow",
 )
 
+# The sensor model of ``Sensors(noise=1)``: one standard deviation per observation column
+# (columns 9 and 10 follow the altitude's and a heading's noise), after Beard & McLain, "Small
+# Unmanned Aircraft" (2012), ch. 7: rate gyros 0.13 deg/s, a static-pressure altimeter 0.01 kPa
+# (2.8 ft), GNSS velocity 0.05 m/s (0.16 ft/s); attitude 0.5 deg and heading 1 deg as an AHRS
+# estimates them.
+SENSOR_NOISE_STD = np.array([0.13, 0.13, 0.13, 2.8, 0.5, 0.5, 0.16, 0.16, 0.16], dtype=np.float64)
+HEADING_NOISE_STD_DEG = 1.0
+FT_PER_DEG_LATITUDE = 364_566.0  # a degree of latitude, near enough for a microburst's offset
+
 _OBS_LIMIT = np.array(
     [720.0, 720.0, 720.0, 60_000.0, 90.0, 180.0, 1000.0, 1000.0, 1000.0, 60_000.0, 180.0],
     dtype=np.float32,
@@ -148,8 +160,11 @@ _OBS_LIMIT = np.array(
 _RAD2DEG = 180.0 / math.pi
 # Reset options that may change per episode; the rates fix what one observation means.
 _EPISODE_OPTIONS = frozenset(
-    {"target", "bands", "initial", "target_steps", "weather", "reward", "limits", "episode_s"}
-)
+    {
+        "target", "bands", "initial", "target_steps", "weather", "reward", "limits",
+        "airframe", "sensors", "episode_s",
+    }
+)  # fmt: skip
 
 
 def action_to_controls(action: Any) -> tuple[float, float, float, float]:
@@ -198,6 +213,51 @@ def observation_from_telemetry(record: Mapping[str, Any]) -> np.ndarray:
     )
 
 
+def randomized(task: C172Task, rng: np.random.Generator) -> C172Task:
+    """``task`` with its weather, airframe and sensors drawn as its
+    :class:`~sim.tasks.Randomization` says (``task`` itself when it draws nothing)."""
+    spec = task.randomization
+    if spec.factor_probability == 0.0:
+        return task
+
+    def off_nominal() -> bool:
+        return bool(rng.random() < spec.factor_probability)
+
+    def uniform(bounds: tuple[float, float]) -> float:
+        return float(rng.uniform(*bounds))
+
+    weather, airframe, sensors = {}, {}, {}
+    if off_nominal():
+        weather["turbulence"] = spec.turbulence[int(rng.integers(len(spec.turbulence)))]
+    if off_nominal():
+        weather["wind_speed_kts"] = uniform(spec.wind_speed_kts)
+        weather["wind_from_deg"] = uniform((0.0, 360.0))
+    if off_nominal():
+        weather["microburst"] = dataclasses.replace(
+            task.weather.microburst,
+            downdraft_fps=uniform(spec.downdraft_fps),
+            outflow_kts=uniform(spec.outflow_kts),
+            distance_ft=uniform((5_000.0, 30_000.0)),
+        )
+    for name in ("elevator_effectiveness", "aileron_effectiveness", "power_fraction"):
+        if off_nominal():
+            airframe[name] = uniform(getattr(spec, name))
+    if off_nominal():
+        airframe["weight_lbs"] = uniform(spec.weight_lbs)
+        if airframe["weight_lbs"] >= spec.cg_min_weight_lbs and off_nominal():
+            airframe["cg_x_in"] = uniform(spec.cg_x_in)
+    if off_nominal():
+        sensors["noise"] = uniform(spec.sensor_noise)
+    if off_nominal():
+        sensors["delay_steps"] = int(rng.integers(spec.delay_steps + 1))
+    return dataclasses.replace(
+        task,
+        weather=dataclasses.replace(task.weather, **weather),
+        airframe=dataclasses.replace(task.airframe, **airframe),
+        sensors=dataclasses.replace(task.sensors, **sensors),
+    )
+
+
 class C172Env(gym.Env[np.ndarray, np.ndarray]):
     """Cessna 172 heading and altitude tasks on JSBSim. See the module docstring for spaces.
 
@@ -241,6 +301,23 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
         self._steps = 0
         self._substeps, self._max_steps = self.task.substeps, self.task.max_steps
         self._needs_reset = True
+        self._position = tuple(
+            self.sim.node(n).get_double_value
+            for n in ("position/lat-geod-deg", "position/long-gc-deg")
+        )
+        self._wind_setters = tuple(
+            self.sim.node(f"atmosphere/wind-{axis}-fps").set_double_value
+            for axis in ("north", "east", "down")
+        )
+        self._effectiveness = (1.0, 1.0)  # aileron, elevator
+        self._microburst: tuple[float, float, float, float, float, float] | None = None
+        self._sensor_rng: np.random.Generator | None = None
+        self._sensed: deque[np.ndarray] = deque()
+        try:
+            self._check_mass(self.task)  # fail at construction, not at the first reset
+        except ValueError:
+            self.sim.close()
+            raise
 
     # -- Gymnasium API -------------------------------------------------------------------------
 
@@ -251,6 +328,7 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
         episode = self._episode_task(options)  # validate before touching any state
         super().reset(seed=seed)
         rng = self.np_random
+        episode = randomized(episode, rng)
         self._episode = episode
         self._substeps, self._max_steps = episode.substeps, episode.max_steps
         ic = episode.initial
@@ -271,11 +349,13 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
             wind_speed_kts=episode.weather.wind_speed_kts,
             wind_from_deg=episode.weather.wind_from_deg,
         )
+        self._set_airframe(episode)
         self.sim.reset(
             state,
             random_seed=int(rng.integers(0, 2**31 - 1)),
             turbulence=episode.weather.turbulence,
         )
+        self._microburst = self._place_microburst(episode, state)
         info: dict[str, Any] = {}
         if ic.trim:
             self.sim["fcs/throttle-cmd-norm"] = 0.7  # the trim's starting guess
@@ -287,17 +367,29 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
         self._steps = 0
         self._needs_reset = False
         info.update(self._target_info())
-        return np.array(self._read_state(), dtype=np.float32), info
+        sensors = episode.sensors
+        # Only a faulty sensor draws from the episode's generator: nominal episodes keep theirs.
+        self._sensor_rng = np.random.default_rng(rng.integers(2**63)) if sensors.active else None
+        obs = np.array(self._read_state(), dtype=np.float32)
+        if self._sensor_rng is None:
+            return obs, info
+        sensed = self._sense(obs)
+        self._sensed = deque([sensed] * sensors.delay_steps)
+        info["true_observation"] = obs.tolist()
+        return sensed.copy(), info
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._needs_reset:
             raise RuntimeError("call reset() before step(), and after an episode ends")
         set_aileron, set_elevator, set_rudder, set_throttle = self._control_setters
         aileron, elevator, rudder, throttle = action_to_controls(action)
-        set_aileron(aileron)
-        set_elevator(elevator)
+        aileron_effectiveness, elevator_effectiveness = self._effectiveness
+        set_aileron(aileron * aileron_effectiveness)
+        set_elevator(elevator * elevator_effectiveness)
         set_rudder(rudder)
         set_throttle(throttle)
+        if self._microburst is not None:
+            self._blow_microburst()
         run = self.sim.fdm.run
         for _ in range(self._substeps):
             run()
@@ -327,7 +419,12 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
         if truncated:
             info["truncation_reason"] = "time_limit"
         self._needs_reset = bool(failure) or truncated
-        return np.array(state, dtype=np.float32), step_reward, bool(failure), truncated, info
+        obs = np.array(state, dtype=np.float32)
+        if self._sensor_rng is not None:
+            info["true_observation"] = obs.tolist()
+            self._sensed.append(self._sense(obs))
+            obs = self._sensed.popleft().copy()  # a delayed one may have been returned before
+        return obs, step_reward, bool(failure), truncated, info
 
     def close(self) -> None:
         self.sim.close()
@@ -459,6 +556,66 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
 
     # -- internals ------------------------------------------------------------------------------
 
+    def _ballast(self, airframe: Airframe) -> tuple[float, float | None]:
+        """The ballast (lb, and its arm in inches, ``None`` for none) that gives ``airframe``'s
+        weight and CG; ``ValueError`` if it would have to be negative."""
+        loaded_weight, loaded_cg = self.sim.loaded_weight_lbs, self.sim.loaded_cg_x_in
+        weight = loaded_weight if airframe.weight_lbs is None else airframe.weight_lbs
+        cg = loaded_cg if airframe.cg_x_in is None else airframe.cg_x_in
+        ballast, moment = weight - loaded_weight, weight * cg - loaded_weight * loaded_cg
+        if ballast < 0.0 or (ballast == 0.0 and abs(moment) > 1e-6):
+            raise ValueError(
+                f"Airframe: {weight:g} lb with the CG at {cg:g} in needs {ballast:g} lb of "
+                f"ballast; only weight above the loaded {loaded_weight:g} lb can move the CG"
+            )
+        return ballast, (moment / ballast if ballast > 0.0 else None)
+
+    def _set_airframe(self, episode: C172Task) -> None:
+        """Apply the episode's airframe (every reset, so that none outlives its episode)."""
+        airframe = episode.airframe
+        ballast_lbs, ballast_x_in = self._ballast(airframe)
+        self.sim.set_airframe(airframe.power_fraction, ballast_lbs, ballast_x_in)
+        self._effectiveness = (airframe.aileron_effectiveness, airframe.elevator_effectiveness)
+
+    def _place_microburst(
+        self, episode: C172Task, start: InitialState
+    ) -> tuple[float, float, float, float, float, float] | None:
+        """(start latitude, start longitude, the centre's north and east offsets from the
+        start in ft, and the steady wind north and east in ft/s), or ``None`` without one."""
+        burst = episode.weather.microburst
+        if not burst.active:
+            return None
+        track = math.radians(episode.target.heading_deg)
+        return (
+            start.latitude_deg,
+            start.longitude_deg,
+            burst.distance_ft * math.cos(track),
+            burst.distance_ft * math.sin(track),
+            *start.wind_north_east_fps(),
+        )
+
+    def _blow_microburst(self) -> None:
+        """Set the wind to the steady wind plus the microburst's where the aircraft is now."""
+        lat0, lon0, centre_north, centre_east, steady_north, steady_east = self._microburst
+        latitude, longitude = (get() for get in self._position)
+        north = (latitude - lat0) * FT_PER_DEG_LATITUDE - centre_north
+        east = (longitude - lon0) * FT_PER_DEG_LATITUDE * math.cos(math.radians(lat0)) - centre_east
+        burst_north, burst_east, burst_down = self._episode.weather.microburst.wind_fps(north, east)
+        set_north, set_east, set_down = self._wind_setters
+        set_north(steady_north + burst_north)
+        set_east(steady_east + burst_east)
+        set_down(burst_down)
+
+    def _sense(self, obs: np.ndarray) -> np.ndarray:
+        """What the sensors report of the true observation ``obs`` (see ``Sensors``)."""
+        scale = self._episode.sensors.noise
+        noise = self._sensor_rng.standard_normal(10) * scale
+        sensed = obs.astype(np.float64)
+        sensed[:9] += noise[:9] * SENSOR_NOISE_STD
+        sensed[9] -= noise[3] * SENSOR_NOISE_STD[3]  # the altitude error sees the altimeter
+        sensed[10] = wrap_degrees(sensed[10] - noise[9] * HEADING_NOISE_STD_DEG)
+        return sensed.astype(np.float32)
+
     def _episode_task(self, options: dict[str, Any] | None) -> C172Task:
         if not options:
             return self.task
@@ -468,7 +625,17 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
                 f"reset options {sorted(fixed)} cannot change per episode; "
                 f"allowed: {sorted(_EPISODE_OPTIONS)}"
             )
-        return replace_nested(self.task, options)
+        episode = replace_nested(self.task, options)
+        self._check_mass(episode)
+        return episode
+
+    def _check_mass(self, task: C172Task) -> None:
+        """``ValueError`` unless the task's airframe, and any its randomisation draws, can be
+        ballasted from the loaded aircraft."""
+        self._ballast(task.airframe)
+        if task.randomization.factor_probability > 0.0:
+            lightest = task.randomization.weight_lbs[0]
+            self._ballast(dataclasses.replace(task.airframe, weight_lbs=lightest, cg_x_in=None))
 
     def _target_schedule(self, rng: np.random.Generator) -> list[tuple[int, Target]]:
         steps = self._episode.target_steps

@@ -32,8 +32,13 @@ _ECCENTRICITY_SQ = 1.0 - (_SEMI_MINOR_FT / _SEMI_MAJOR_FT) ** 2
 
 # Milspec turbulence (JSBSim turb-type 3): wind at 20 ft AGL and the probability-of-exceedance
 # index, after MIL-HDBK-1797 (light 15 kt / 1e-2, moderate 30 kt / 1e-3, severe 45 kt / 1e-5).
-_MILSPEC = {"light": (15.0, 3), "moderate": (30.0, 4), "severe": (45.0, 6)}
+# Extreme is the milspec's last curve (1e-6), index 7.
+_MILSPEC = {"light": (15.0, 3), "moderate": (30.0, 4), "severe": (45.0, 6), "extreme": (45.0, 7)}
 _TURB_TYPE_MILSPEC = 3
+_VOLUMETRIC_EFFICIENCY = "propulsion/engine/volumetric-efficiency"
+# The c172p's fifth point mass (its baggage, empty as loaded) carries any ballast.
+_BALLAST_WEIGHT = "inertia/pointmass-weight-lbs[4]"
+_BALLAST_X = "inertia/pointmass-location-X-inches[4]"
 
 
 @contextlib.contextmanager
@@ -156,6 +161,11 @@ class FlightDynamics:
         self.fdm.set_dt(1.0 / sim_hz)
         self._ic_path = os.path.join(self._workdir, "reset.xml")
         self.model = model
+        self._volumetric_efficiency = self.fdm[_VOLUMETRIC_EFFICIENCY]
+        self._ballast_x_in = self.fdm[_BALLAST_X]
+        self.fdm.run_ic()  # the mass properties are computed from here on
+        self.loaded_weight_lbs = self.fdm["inertia/weight-lbs"]
+        self.loaded_cg_x_in = self.fdm["inertia/cg-x-in"]
 
     def node(self, name: str) -> jsbsim.FGPropertyNode:
         """The property node for ``name``: its bound getters and setters skip the name lookup
@@ -170,6 +180,25 @@ class FlightDynamics:
 
     def __setitem__(self, name: str, value: float) -> None:
         self.fdm[name] = value
+
+    def set_airframe(
+        self,
+        power_fraction: float = 1.0,
+        ballast_lbs: float = 0.0,
+        ballast_x_in: float | None = None,
+    ) -> None:
+        """Scale the engine's power and load ballast (at ``ballast_x_in``, inches aft of the
+        datum; by default where the model's baggage sits) from the next :meth:`reset` on; the
+        defaults restore the model as loaded.
+
+        With a fixed-pitch propeller the absorbed power grows with rpm cubed and the engine's
+        with torque (proportional to its volumetric efficiency) times rpm, so full-throttle
+        power scales with the efficiency to the 3/2: the efficiency is scaled by
+        ``power_fraction ** (2/3)``.
+        """
+        self.fdm[_VOLUMETRIC_EFFICIENCY] = self._volumetric_efficiency * power_fraction ** (2 / 3)
+        self.fdm[_BALLAST_WEIGHT] = ballast_lbs
+        self.fdm[_BALLAST_X] = self._ballast_x_in if ballast_x_in is None else ballast_x_in
 
     def reset(self, state: InitialState, *, random_seed: int, turbulence: str = "none") -> None:
         """Put the aircraft at ``state`` with engines running and the given weather."""

@@ -29,6 +29,9 @@ changed on that step). Rows whose state is not finite (the failing step of a
     first step), ``max(0, max(-sign(e_0) * e))`` over the segment, 0 if never past. The heading
     error is unwrapped along the segment, so a turn through +-180 stays continuous; a turn the
     long way round counts as no overshoot.
+* ``held`` (tasks without target steps only, else ``None``): the episode reached its time limit
+  and from its first minute on never left +-100 ft and +-15 deg of the target (the robustness
+  suite's "holds").
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ ROLL = OBSERVATION_INDEX["roll"]
 ALTITUDE_ERROR = OBSERVATION_INDEX["altitude_error"]
 HEADING_ERROR = OBSERVATION_INDEX["heading_error"]
 HEADING_TIGHT_DEG = 5.0
+HOLD_AFTER_S, HOLD_ALTITUDE_FT, HOLD_HEADING_DEG = 60.0, 100.0, 15.0
 
 
 class Policy(Protocol):
@@ -83,8 +87,11 @@ class FlightLog:
         info: dict[str, Any],
     ) -> None:
         """Append one ``env.step`` (its ``action`` and what came back); on the last step also
-        keep the outcome (the termination or truncation reason) and whether it terminated."""
-        self.observations.append(obs)
+        keep the outcome (the termination or truncation reason) and whether it terminated.
+        With faulty sensors the log keeps the true state (``info["true_observation"]``), not
+        what the policy saw, so the figures measure the flight."""
+        true_obs = info.get("true_observation")
+        self.observations.append(obs if true_obs is None else np.asarray(true_obs, np.float32))
         self.actions.append(np.asarray(action, dtype=np.float32))
         self.rewards.append(float(step_reward))
         self.targets.append((info["target_heading_deg"], info["target_altitude_ft"]))
@@ -206,6 +213,7 @@ class EpisodeFigures:
     max_bank_deg: float
     smoothness: float
     responses: tuple[StepResponse, ...]
+    held: bool | None
 
 
 def episode_figures(log: FlightLog, seed: int, from_start: bool) -> EpisodeFigures:
@@ -237,6 +245,16 @@ def episode_figures(log: FlightLog, seed: int, from_start: bool) -> EpisodeFigur
         max_bank_deg=float(np.max(np.abs(obs[:, ROLL]))),
         smoothness=float(np.mean(np.abs(np.diff(actions, axis=0)))) if len(actions) > 1 else 0.0,
         responses=responses,
+        held=_held(obs, time_s, log.terminated) if from_start else None,
+    )
+
+
+def _held(obs: np.ndarray, time_s: np.ndarray, crashed: bool) -> bool:
+    after = obs[time_s > HOLD_AFTER_S]
+    return bool(
+        not crashed
+        and np.all(np.abs(after[:, ALTITUDE_ERROR]) <= HOLD_ALTITUDE_FT)
+        and np.all(np.abs(after[:, HEADING_ERROR]) <= HOLD_HEADING_DEG)
     )
 
 

@@ -18,7 +18,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal, get_args
 
-Turbulence = Literal["none", "light", "moderate", "severe"]
+from sim.units import FPS_PER_KT
+
+Turbulence = Literal["none", "light", "moderate", "severe", "extreme"]
 TURBULENCE_LEVELS: tuple[str, ...] = get_args(Turbulence)
 
 
@@ -141,12 +143,58 @@ class TargetSteps:
 
 
 @dataclass(frozen=True)
+class Microburst:
+    """An axisymmetric microburst centred on the first target's track, ``distance_ft`` ahead of
+    the start; ``downdraft_fps == outflow_kts == 0`` (the default) is none.
+
+    The wind it adds at horizontal distance ``r`` from its centre is Vicroy's analytical shape
+    (NASA TM-104053, 1991, with its shaping exponent 2) at one height: a downdraft
+    ``w(r) = W exp(-(r/R)^2)`` and a radial outflow ``u(r) = k U (R/r) (1 - exp(-(r/R)^2))``,
+    with ``k`` such that the outflow peaks at ``U`` (at ``r = 1.12 R``). Crossing the centre,
+    the wind thus turns from a headwind of ``U`` to a tailwind of ``U``.
+    """
+
+    downdraft_fps: float = 0.0
+    outflow_kts: float = 0.0
+    radius_ft: float = 3000.0
+    distance_ft: float = 15_000.0
+
+    def __post_init__(self) -> None:
+        _check_range(self, "downdraft_fps", 0.0, 100.0)
+        _check_range(self, "outflow_kts", 0.0, 60.0)
+        _check_range(self, "radius_ft", 100.0, 50_000.0)
+        _check_range(self, "distance_ft", 0.0, 500_000.0)
+
+    @property
+    def active(self) -> bool:
+        return self.downdraft_fps > 0.0 or self.outflow_kts > 0.0
+
+    def wind_fps(self, north_ft: float, east_ft: float) -> tuple[float, float, float]:
+        """The wind (north, east, down; ft/s) at ``north_ft``, ``east_ft`` from the centre."""
+        r = math.hypot(north_ft, east_ft)
+        x2 = (r / self.radius_ft) ** 2
+        down = self.downdraft_fps * math.exp(-x2)
+        if r < 1e-9:
+            return 0.0, 0.0, down
+        outflow = _VICROY_PEAK * self.outflow_kts * FPS_PER_KT * (self.radius_ft / r)
+        outflow *= 1.0 - math.exp(-x2)
+        return outflow * north_ft / r, outflow * east_ft / r, down
+
+
+# 1 / max over x of (1 - exp(-x^2)) / x, reached at x = 1.1209.
+_VICROY_PEAK = 1.0 / 0.6381726863
+
+
+@dataclass(frozen=True)
 class Weather:
-    """Steady wind plus JSBSim's MIL-F-8785C / MIL-HDBK-1797 ("Milspec") turbulence."""
+    """Steady wind plus JSBSim's MIL-F-8785C / MIL-HDBK-1797 ("Milspec") turbulence, and a
+    microburst. The levels are JSBSim's probability-of-exceedance curves (FGWinds.h and
+    MIL-F-8785C figure 7): light 1e-2, moderate 1e-3, severe 1e-5 and extreme 1e-6."""
 
     wind_speed_kts: float = 0.0
     wind_from_deg: float = 270.0
     turbulence: Turbulence = "none"
+    microburst: Microburst = field(default_factory=Microburst)
 
     def __post_init__(self) -> None:
         _check_range(self, "wind_speed_kts", 0.0, 60.0)
@@ -155,6 +203,59 @@ class Weather:
             raise ValueError(
                 f"Weather.turbulence must be one of {TURBULENCE_LEVELS}, got {self.turbulence!r}"
             )
+
+
+@dataclass(frozen=True)
+class Airframe:
+    """An off-nominal aircraft; the defaults are the c172p as loaded (1,880 lb, CG 42.1 in).
+
+    * ``elevator_effectiveness``, ``aileron_effectiveness``: the fraction of the commanded
+      deflection the surface reaches (icing, a jammed tab); the trim tabs are not scaled.
+    * ``power_fraction``: the engine's power at every throttle, as a fraction of its own
+      (JSBSim's piston model scales it with the volumetric efficiency).
+    * ``weight_lbs``, ``cg_x_in``: the gross weight and the CG's arm (inches aft of the
+      datum, the firewall, as in the POH) that ballast at the baggage point mass reaches;
+      ``None`` keeps the loaded value. Both may only add weight.
+    """
+
+    elevator_effectiveness: float = 1.0
+    aileron_effectiveness: float = 1.0
+    power_fraction: float = 1.0
+    weight_lbs: float | None = None
+    cg_x_in: float | None = None
+
+    def __post_init__(self) -> None:
+        _check_range(self, "elevator_effectiveness", 0.05, 1.0)
+        _check_range(self, "aileron_effectiveness", 0.05, 1.0)
+        _check_range(self, "power_fraction", 0.1, 1.0)
+        if self.weight_lbs is not None:
+            _check_range(self, "weight_lbs", 1000.0, 4000.0)
+        if self.cg_x_in is not None:
+            _check_range(self, "cg_x_in", 20.0, 60.0)
+
+
+@dataclass(frozen=True)
+class Sensors:
+    """What the policy sees: the observation with noise and delay (the reward, the failure
+    checks and the figures use the true state, given in ``info["true_observation"]``).
+
+    ``noise`` scales the per-column standard deviations of :data:`sim.c172.SENSOR_NOISE_STD`
+    (0: none, 1: the sensor model documented there); ``delay_steps`` returns the observation
+    of that many agent steps ago (the first one repeated at an episode's start).
+    """
+
+    noise: float = 0.0
+    delay_steps: int = 0
+
+    def __post_init__(self) -> None:
+        _check_range(self, "noise", 0.0, 10.0)
+        if isinstance(self.delay_steps, bool) or not isinstance(self.delay_steps, int):
+            raise ValueError(f"Sensors.delay_steps must be an int, got {self.delay_steps!r}")
+        _check_range(self, "delay_steps", 0, 50)
+
+    @property
+    def active(self) -> bool:
+        return self.noise > 0.0 or self.delay_steps > 0
 
 
 @dataclass(frozen=True)
@@ -192,6 +293,51 @@ class Limits:
 
 
 @dataclass(frozen=True)
+class Randomization:
+    """Domain randomisation, for training: each factor of an episode is off-nominal with
+    probability ``factor_probability``, then drawn uniformly from its range (``turbulence`` from
+    its levels, the wind from any direction, the delay from ``0..delay_steps``), from the env's
+    own generator before the start's draws; the task's own values fly otherwise. A CG is drawn
+    only at ``cg_min_weight_lbs`` or more (less ballast would sit at absurd arms).
+    ``factor_probability = 0`` (the default) draws nothing."""
+
+    factor_probability: float = 0.0
+    turbulence: tuple[Turbulence, ...] = ("light", "moderate", "severe")
+    wind_speed_kts: tuple[float, float] = (5.0, 30.0)
+    downdraft_fps: tuple[float, float] = (4.0, 15.0)
+    outflow_kts: tuple[float, float] = (5.0, 20.0)
+    elevator_effectiveness: tuple[float, float] = (0.3, 1.0)
+    aileron_effectiveness: tuple[float, float] = (0.4, 1.0)
+    power_fraction: tuple[float, float] = (0.6, 1.0)
+    weight_lbs: tuple[float, float] = (1900.0, 2400.0)
+    cg_x_in: tuple[float, float] = (38.5, 47.3)
+    cg_min_weight_lbs: float = 2200.0
+    sensor_noise: tuple[float, float] = (0.5, 1.5)
+    delay_steps: int = 2
+
+    def __post_init__(self) -> None:
+        _check_range(self, "factor_probability", 0.0, 1.0)
+        if not self.turbulence or any(t not in TURBULENCE_LEVELS for t in self.turbulence):
+            raise ValueError(
+                f"Randomization.turbulence must be levels of {TURBULENCE_LEVELS}, "
+                f"got {self.turbulence!r}"
+            )
+        _check_interval(self, "wind_speed_kts", 0.0, 60.0)
+        _check_interval(self, "downdraft_fps", 0.0, 100.0)
+        _check_interval(self, "outflow_kts", 0.0, 60.0)
+        _check_interval(self, "elevator_effectiveness", 0.05, 1.0)
+        _check_interval(self, "aileron_effectiveness", 0.05, 1.0)
+        _check_interval(self, "power_fraction", 0.1, 1.0)
+        _check_interval(self, "weight_lbs", 1000.0, 4000.0)
+        _check_interval(self, "cg_x_in", 20.0, 60.0)
+        _check_range(self, "cg_min_weight_lbs", 1000.0, 4000.0)
+        _check_interval(self, "sensor_noise", 0.0, 10.0)
+        if isinstance(self.delay_steps, bool) or not isinstance(self.delay_steps, int):
+            raise ValueError(f"Randomization.delay_steps must be an int, got {self.delay_steps!r}")
+        _check_range(self, "delay_steps", 0, 50)
+
+
+@dataclass(frozen=True)
 class C172Task:
     """A whole C172 task. ``episode_s`` is a time limit: reaching it truncates, never terminates."""
 
@@ -202,6 +348,9 @@ class C172Task:
     weather: Weather = field(default_factory=Weather)
     reward: RewardConfig = field(default_factory=RewardConfig)
     limits: Limits = field(default_factory=Limits)
+    airframe: Airframe = field(default_factory=Airframe)
+    sensors: Sensors = field(default_factory=Sensors)
+    randomization: Randomization = field(default_factory=Randomization)
     episode_s: float = 300.0
     agent_hz: float = 10.0
     sim_hz: float = 120.0
@@ -271,6 +420,69 @@ TASKS: dict[str, C172Task] = {
         episode_s=240.0,
     ),
 }
+
+
+# The robustness suite: the seed task's start and target, five minutes, with one off-nominal
+# factor each. The sources of each strength:
+ROBUST_TASKS: dict[str, C172Task] = {
+    # JSBSim's Milspec turbulence at its "severe" curve (probability of exceedance 1e-5,
+    # MIL-F-8785C fig. 7; FGWinds.h's reference values) in a 25 kt wind.
+    "turbulence-severe": C172Task(
+        initial=_SEED_TASK_START, weather=Weather(wind_speed_kts=25.0, turbulence="severe")
+    ),
+    # The milspec's last curve (1e-6, "extreme", severity 7) in a 30 kt wind.
+    "turbulence-extreme": C172Task(
+        initial=_SEED_TASK_START, weather=Weather(wind_speed_kts=30.0, turbulence="extreme")
+    ),
+    # A microburst on the track about 80 s after the start: a 30 kt head-to-tail change and a
+    # 720 fpm downdraft across 6,000 ft, inside the AIM's envelope (7-1-24: under a mile across,
+    # downdrafts to 6,000 fpm, shear to 90 kt). Its F-factor averaged over 1 km peaks at 0.125,
+    # above the 0.105 at which airborne wind-shear warning systems alert (FAA AC 25-12); the
+    # c172p's excess climb at 100 KCAS is about 0.07.
+    "microburst": C172Task(
+        initial=_SEED_TASK_START,
+        weather=Weather(
+            microburst=Microburst(downdraft_fps=12.0, outflow_kts=15.0, radius_ft=3000.0)
+        ),
+    ),
+    # Reduced authority, as LMXIX/cessna172-RL-control's 40 % elevator: icing or a jammed tab.
+    "elevator-40": C172Task(
+        initial=_SEED_TASK_START, airframe=Airframe(elevator_effectiveness=0.4)
+    ),
+    "aileron-50": C172Task(initial=_SEED_TASK_START, airframe=Airframe(aileron_effectiveness=0.5)),
+    # +20 % over the weight flown (1,880 lb), the CG where it is.
+    "heavy": C172Task(initial=_SEED_TASK_START, airframe=Airframe(weight_lbs=2256.0)),
+    # The Cessna 172P Information Manual's CG limits at its 2,400 lb maximum (normal category):
+    # forward 38.5 in aft of the datum, aft 47.3 in.
+    "cg-forward": C172Task(
+        initial=_SEED_TASK_START, airframe=Airframe(weight_lbs=2400.0, cg_x_in=38.5)
+    ),
+    "cg-aft": C172Task(
+        initial=_SEED_TASK_START, airframe=Airframe(weight_lbs=2400.0, cg_x_in=47.3)
+    ),
+    # An engine giving 70 % of its full-throttle power.
+    "power-70": C172Task(initial=_SEED_TASK_START, airframe=Airframe(power_fraction=0.7)),
+    # Sensor noise at the levels of sim.c172.SENSOR_NOISE_STD, and two steps (0.2 s) of delay.
+    "sensors": C172Task(initial=_SEED_TASK_START, sensors=Sensors(noise=1.0, delay_steps=2)),
+    # Larger and faster target changes than S2's: 12 in 10 minutes, heading 45-180 deg and
+    # altitude 1,000-2,500 ft each, between 2,000 and 10,000 ft.
+    "targets-unseen": C172Task(
+        initial=InitialConditions(altitude_jitter_ft=300.0, heading_jitter_deg=45.0),
+        target_steps=TargetSteps(
+            count=12,
+            heading_change_deg=(45.0, 180.0),
+            altitude_change_ft=(1000.0, 2500.0),
+            altitude_limits_ft=(2000.0, 10_000.0),
+        ),
+        episode_s=600.0,
+    ),
+}
+TASKS.update({f"robust-{name}": task for name, task in ROBUST_TASKS.items()})
+# For learning to fly the robustness suite: steps-short with every factor off-nominal in half
+# of the episodes (the suite's own scenarios are flown on its evaluation seeds only).
+TASKS["steps-short-randomized"] = dataclasses.replace(
+    TASKS["steps-short"], randomization=Randomization(factor_probability=0.5)
+)
 
 
 def replace_nested(obj: Any, overrides: Mapping[str, Any]) -> Any:

@@ -13,10 +13,11 @@ from rich.console import Console
 from agent.evaluation import (
     PID_BASELINE,
     SCENARIOS,
+    SUITES,
     PolicySpec,
     acceptance,
     evaluate_suite,
-    render_table,
+    render_tables,
 )
 from agent.landing import episode_frames, evaluate_landing
 from agent.policy import SHIPPED_DRONE_POLICY, BernoulliPolicy, load_policy
@@ -31,21 +32,27 @@ from skybridge.console import error
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "eval",
-        help="evaluate a C172 policy beside the PID baseline on the seeded scenarios S1-S3, "
-        "or a drone policy's landing success (--sim drone)",
+        help="evaluate a C172 policy beside the PID baseline on the seeded scenarios S1-S3 "
+        "or the robustness suite, or a drone policy's landing success (--sim drone)",
         description="C172 (default): fly a policy and the classical PID baseline over the same "
         "seeded episodes of each scenario (S1: the seed task; S2: 8 target steps in 10 minutes; "
-        "S3: S2 in moderate turbulence and 15 kt wind) and print one table of their figures "
-        "(definitions: agent/evaluation.py). Drone (--sim drone): fly the policy "
-        "deterministically over seeded episodes with a random platform and spawn (episode k: "
-        "seed FIRST_SEED + k), print how they ended, and with --gif draw the first one.",
+        "S3: S2 in moderate turbulence and 15 kt wind; --suite robust: S1 in severe and extreme "
+        "turbulence, a microburst, reduced elevator or aileron, heavy, at the CG limits, 70 % "
+        "power, faulty sensors, and larger target steps) and print one table of their figures "
+        "and the acceptance checks (definitions: agent/evaluation.py). Drone (--sim drone): fly "
+        "the policy deterministically over seeded episodes with a random platform and spawn "
+        "(episode k: seed FIRST_SEED + k), print how they ended, and with --gif draw the first "
+        "one.",
     )
     parser.add_argument("--sim", choices=("c172", "drone"), default="c172", help="default c172")
     parser.add_argument(
         "--policy",
         type=Path,
+        nargs="+",
         default=None,
-        help="a policy file (policy.pt); required for the c172, drone default "
+        metavar="FILE",
+        help="policy files (policy.pt): for the c172 one or more, required, flown side by side "
+        "with the PID on the same episodes; for the drone one, default "
         "agent/policies/drone-ppo.pt",
     )
     parser.add_argument(
@@ -58,12 +65,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="PATH",
         help="drone: an animated GIF of the first episode (seed FIRST_SEED)",
     )
-    parser.add_argument(
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument(
+        "--suite",
+        choices=sorted(SUITES),
+        default="nominal",
+        help="the scenarios of a suite: nominal (S1-S3, the default) or robust",
+    )
+    which.add_argument(
         "--scenarios",
         nargs="+",
-        choices=sorted(SCENARIOS),
-        default=sorted(SCENARIOS),
-        help="which scenarios (default all)",
+        choices=list(SCENARIOS),
+        metavar="NAME",
+        help=f"named scenarios instead: {', '.join(SCENARIOS)}",
     )
     parser.add_argument("--first-seed", type=int, default=0, help="seed of the first episode")
     parser.add_argument("--workers", type=int, default=2, help="processes (default 2)")
@@ -98,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     if args.episodes < 1 or args.workers < 1:
         return error(errors, "--episodes and --workers must be >= 1")
     try:
-        policy = load_policy(args.policy)  # fail fast, before any worker starts
+        specs = policy_specs(args.policy)  # fail fast, before any worker starts
     except ValueError as exc:
         return error(errors, exc)
     with contextlib.ExitStack() as stack:
@@ -114,8 +128,8 @@ def run(args: argparse.Namespace) -> int:
                 return error(errors, exc)
             router = args.router
         suite = evaluate_suite(
-            {policy.name: PolicySpec("file", str(args.policy)), "pid": PID_BASELINE},
-            scenarios=[SCENARIOS[name] for name in args.scenarios],
+            {**specs, "pid": PID_BASELINE},
+            scenarios=[SCENARIOS[name] for name in args.scenarios or SUITES[args.suite]],
             episodes=args.episodes,
             first_seed=args.first_seed,
             workers=args.workers,
@@ -124,17 +138,31 @@ def run(args: argparse.Namespace) -> int:
             router=router,
         )
     report = suite.to_json()
-    report["acceptance"] = acceptance(suite, policy.name)
+    report["acceptance"] = {name: acceptance(suite, name) for name in specs}
     if emit_json(args, report):
         return 0
-    console.print(render_table(suite))
+    console.print(*render_tables(suite, scenarios_per_table=max(1, 6 // (len(specs) + 1))))
     if args.record is not None:
         console.print(f"recording: [bold]{args.record}[/bold] (skybridge inspect / plot it)")
-    failed = [name for name, ok in report["acceptance"].items() if not ok]
-    console.print(
-        "acceptance: all met" if not failed else f"acceptance: not met: {', '.join(failed)}"
-    )
+    for name, checks in report["acceptance"].items():
+        failed = [check for check, ok in checks.items() if not ok]
+        verdict = "all met" if not failed else f"not met: {', '.join(failed)}"
+        console.print(f"acceptance ({name}): {verdict}")
     return 0
+
+
+def policy_specs(paths: list[Path]) -> dict[str, PolicySpec]:
+    """Each policy file by its name (its file's stem where two share one); ``ValueError`` for
+    a file that does not load as a C172 policy."""
+    specs: dict[str, PolicySpec] = {}
+    for path in paths:
+        if str(path) in (spec.path for spec in specs.values()):
+            raise ValueError(f"--policy {path} is given twice")
+        name = load_policy(path).name
+        if name in specs or name == "pid":
+            name = path.stem if path.stem not in specs and path.stem != "pid" else str(path)
+        specs[name] = PolicySpec("file", str(path))
+    return specs
 
 
 def emit_json(args: argparse.Namespace, report: dict) -> bool:
@@ -151,7 +179,9 @@ def run_drone(args: argparse.Namespace, console: Console, errors: Console) -> in
     episodes = 1000 if args.episodes is None else args.episodes
     if episodes < 1:
         return error(errors, "--episodes must be >= 1")
-    path = args.policy or SHIPPED_DRONE_POLICY
+    if args.policy is not None and len(args.policy) > 1:
+        return error(errors, "the drone evaluates one --policy at a time")
+    path = args.policy[0] if args.policy else SHIPPED_DRONE_POLICY
     try:
         policy = load_policy(path)
     except ValueError as exc:

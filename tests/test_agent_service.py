@@ -356,7 +356,7 @@ def test_eval_json_has_every_figure_for_policy_and_baseline():
     for result_of_policy in policies.values():
         assert figures <= set(result_of_policy["figures"])
         assert len(result_of_policy["episodes"]) == 2
-    assert "S1 no crashes" in report["acceptance"]
+    assert "S1 no crashes" in report["acceptance"][load_policy(SHIPPED_C172_POLICY).name]
 
 
 def test_the_documented_policy_command_runs_in_short_form(tmp_path):

@@ -13,7 +13,7 @@ from agent.evaluation import (
     evaluate,
     evaluate_suite,
     load,
-    render_table,
+    render_tables,
 )
 from sim.flight import FlightLog, StepResponse, episode_figures, fly_episode
 
@@ -164,7 +164,7 @@ def test_json_has_every_figure_for_every_scenario_and_policy():
             assert set(result["figures"]) == figure_names
             assert [e["seed"] for e in result["episodes"]] == [0, 1]
             assert all("outcome" in e and "responses" in e for e in result["episodes"])
-    table = render_table(suite)
+    (table,) = render_tables(suite)
     assert table.row_count == len(figure_names) - 3  # all but episodes, responses, mean
     assert len(table.columns) == 1 + 4  # the figure, then 2 scenarios x 2 policies
     checks = acceptance(suite, "linear")
