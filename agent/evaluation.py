@@ -293,7 +293,8 @@ def acceptance(result: SuiteResult, policy: str, baseline: str = "pid") -> dict[
                 1.0 + SMOOTHNESS_TOLERANCE
             )
             continue
-        if theirs.crashes or (theirs.held_pct is not None and theirs.held_pct < 100.0):
+        # Holding is defined for tasks without target steps; elsewhere "no crashes" stands.
+        if theirs.held_pct is not None and (theirs.crashes or theirs.held_pct < 100.0):
             checks[f"{name} holds where {baseline} does not"] = ours.held_pct == 100.0
         factor = 1.0 - ROBUST_MARGIN if name in ROBUST_MARGIN_SCENARIOS else 1.0
         checks[f"{name} altitude RMS"] = ours.altitude_rms_ft <= factor * theirs.altitude_rms_ft
@@ -399,7 +400,10 @@ def _fly_all(
                 ProcessPoolExecutor(
                     workers,
                     mp_context=multiprocessing.get_context("spawn"),
-                    initializer=_single_threaded,
+                    # the PID alone needs no torch, so a PID-only pool imports none
+                    initializer=_single_threaded
+                    if any(c.spec.kind == "file" for c in chunks)
+                    else None,
                 )
             ).map
         )
@@ -412,7 +416,7 @@ def _fly_all(
 def _single_threaded() -> None:
     """A worker's torch runs on one thread: the workers already fill the cores, and more
     threads per worker only spin against each other (small networks, batches of 10)."""
-    import torch  # only the workers need it: the PID flies without
+    import torch  # here: only the workers of a pool that flies policy files need it
 
     torch.set_num_threads(1)
 

@@ -23,9 +23,8 @@ import msgspec
 from msgspec import Meta, Struct
 
 from bridge.protocol import Event, Message, State, States
-from sim.units import M_PER_FT
+from sim.units import M_PER_FT, north_east_m
 
-EARTH_RADIUS_M = 6_371_008.8
 MAP_FRAME = "map"
 LOG_TOPIC = "foxglove/log"
 
@@ -346,8 +345,7 @@ class Deriver:
             ],
         )
         lat0, lon0 = self.origin
-        east = math.radians(lon - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
-        north = math.radians(lat - lat0) * EARTH_RADIUS_M
+        north, east = north_east_m(lat0, lon0, lat, lon)
         transform = FrameTransform(
             timestamp=stamp,
             parent_frame_id=MAP_FRAME,

@@ -65,7 +65,7 @@ from sim.tasks import (
     reward,
     wrap_degrees,
 )
-from sim.units import FPS_PER_KT
+from sim.units import FPS_PER_KT, M_PER_FT, north_east_m
 
 OBSERVATION_FIELDS: tuple[str, ...] = (
     "roll_rate",
@@ -151,7 +151,6 @@ TELEMETRY_PROPERTIES: tuple[str, ...] = (
 # estimates them.
 SENSOR_NOISE_STD = np.array([0.13, 0.13, 0.13, 2.8, 0.5, 0.5, 0.16, 0.16, 0.16], dtype=np.float64)
 HEADING_NOISE_STD_DEG = 1.0
-FT_PER_DEG_LATITUDE = 364_566.0  # a degree of latitude, near enough for a microburst's offset
 
 _OBS_LIMIT = np.array(
     [720.0, 720.0, 720.0, 60_000.0, 90.0, 180.0, 1000.0, 1000.0, 1000.0, 60_000.0, 180.0],
@@ -598,9 +597,10 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
         """Set the wind to the steady wind plus the microburst's where the aircraft is now."""
         lat0, lon0, centre_north, centre_east, steady_north, steady_east = self._microburst
         latitude, longitude = (get() for get in self._position)
-        north = (latitude - lat0) * FT_PER_DEG_LATITUDE - centre_north
-        east = (longitude - lon0) * FT_PER_DEG_LATITUDE * math.cos(math.radians(lat0)) - centre_east
-        burst_north, burst_east, burst_down = self._episode.weather.microburst.wind_fps(north, east)
+        north_m, east_m = north_east_m(lat0, lon0, latitude, longitude)
+        burst_north, burst_east, burst_down = self._episode.weather.microburst.wind_fps(
+            north_m / M_PER_FT - centre_north, east_m / M_PER_FT - centre_east
+        )
         set_north, set_east, set_down = self._wind_setters
         set_north(steady_north + burst_north)
         set_east(steady_east + burst_east)
@@ -633,9 +633,15 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
         """``ValueError`` unless the task's airframe, and any its randomisation draws, can be
         ballasted from the loaded aircraft."""
         self._ballast(task.airframe)
-        if task.randomization.factor_probability > 0.0:
-            lightest = task.randomization.weight_lbs[0]
+        spec = task.randomization
+        if spec.factor_probability > 0.0:
+            lightest = spec.weight_lbs[0]
             self._ballast(dataclasses.replace(task.airframe, weight_lbs=lightest, cg_x_in=None))
+            # a CG is drawn from cg_min_weight_lbs up: the lightest such draw needs ballast
+            lightest_with_cg = max(lightest, spec.cg_min_weight_lbs)
+            if lightest_with_cg <= spec.weight_lbs[1]:
+                for cg in spec.cg_x_in:
+                    self._ballast(Airframe(weight_lbs=lightest_with_cg, cg_x_in=cg))
 
     def _target_schedule(self, rng: np.random.Generator) -> list[tuple[int, Target]]:
         steps = self._episode.target_steps

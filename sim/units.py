@@ -2,6 +2,19 @@
 X-Plane Connect speak metres and metres per second. Nothing here loads JSBSim, so the adapters
 that only talk to the bus can import it."""
 
+import math
+
 FPS_PER_KT = 1.6878098571011957  # feet per second in one knot (1852 m / 3600 s / 0.3048)
 M_PER_FT = 0.3048
 MPS_PER_KT = FPS_PER_KT * M_PER_FT
+EARTH_RADIUS_M = 6_371_008.8  # the mean radius
+
+
+def north_east_m(
+    lat0_deg: float, lon0_deg: float, lat_deg: float, lon_deg: float
+) -> tuple[float, float]:
+    """The local offset (north, east; metres) of a point from an origin, on a sphere of
+    :data:`EARTH_RADIUS_M` (equirectangular: good to well under 1 % within tens of km)."""
+    north = math.radians(lat_deg - lat0_deg) * EARTH_RADIUS_M
+    east = math.radians(lon_deg - lon0_deg) * EARTH_RADIUS_M * math.cos(math.radians(lat0_deg))
+    return north, east

@@ -279,6 +279,11 @@ def test_randomized_training_draws_every_factor_from_its_range_repeatably():
 def test_a_randomization_that_could_draw_negative_ballast_is_refused(make_env):
     with pytest.raises(ValueError, match="ballast"):
         make_env("steps-short-randomized", randomization={"weight_lbs": [1500.0, 2400.0]})
+    with pytest.raises(ValueError, match="ballast"):  # a CG drawn at the loaded weight
+        make_env(
+            "steps-short-randomized",
+            randomization={"weight_lbs": [1880.0, 2400.0], "cg_min_weight_lbs": 1000.0},
+        )
     env = make_env("steps-short-randomized")
     first = [env.reset(seed=seed)[0] for seed in range(5)]
     np.testing.assert_array_equal(first, [env.reset(seed=seed)[0] for seed in range(5)])
