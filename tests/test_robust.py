@@ -20,7 +20,7 @@ from sim.c172 import (
     randomized,
 )
 from sim.flight import FlightLog, episode_figures, fly_episode
-from sim.tasks import ROBUST_TASKS, TASKS, Airframe, Microburst
+from sim.tasks import ROBUST_TASKS, TASKS, Airframe, Microburst, make_task
 from sim.units import FPS_PER_KT
 from skybridge.cli import main
 
@@ -287,3 +287,29 @@ def test_a_randomization_that_could_draw_negative_ballast_is_refused(make_env):
     env = make_env("steps-short-randomized")
     first = [env.reset(seed=seed)[0] for seed in range(5)]
     np.testing.assert_array_equal(first, [env.reset(seed=seed)[0] for seed in range(5)])
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"airframe": {"elevator_effectiveness": math.nan}}, "must be finite"),
+        ({"airframe": {"weight_lbs": math.inf}}, "must be finite"),
+        ({"airframe": {"power_fraction": 1.5}}, "must lie in"),
+        ({"sensors": {"delay_steps": "2"}}, "must be an int"),
+        ({"sensors": {"bogus": 1}}, "unknown option 'bogus'"),
+        ({"weather": {"microburst": {"radius_ft": -1.0}}}, "must lie in"),
+        ({"weather": {"turbulence": "violent"}}, "must be one of"),
+        ({"randomization": {"turbulence": ["bogus"]}}, "must be levels of"),
+        ({"randomization": {"wind_speed_kts": [30.0, 5.0]}}, "pair"),
+    ],
+)
+def test_bad_robustness_options_are_refused_with_a_clear_error(make_env, overrides, message):
+    env = make_env("hold")
+    obs, _ = env.reset(seed=0)
+    with pytest.raises(ValueError, match=message):
+        make_task("hold", **overrides)
+    # randomisation belongs to the task, not to one episode: a reset refuses it as such
+    per_episode = "randomization" not in overrides
+    with pytest.raises(ValueError, match=message if per_episode else "cannot change per episode"):
+        env.reset(seed=1, options=overrides)
+    np.testing.assert_array_equal(env.reset(seed=0)[0], obs)  # nothing of it stayed behind
