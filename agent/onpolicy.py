@@ -66,6 +66,11 @@ class OnPolicyConfig:
     the sum of its absolute values, in proportion to every move (what an evaluation's mean
     ``|delta u|`` counts). ``scale_returns`` divides the learner's reward by the running
     standard deviation of its discounted return (:class:`agent.normalization.ReturnScaler`).
+    ``actor_ema_decay`` > 0 makes the policy a run delivers (its policy files, and so every
+    evaluation of it) an exponential moving average of the actor's weights, updated after
+    every update with this decay (Polyak-Ruppert averaging); training itself is unchanged. At
+    a constant learning rate the weights keep moving about the optimum, and the deterministic
+    policy with them; their average moves far less (docs/agent.md, "A2C on every seed").
     """
 
     num_envs: int = 16
@@ -83,6 +88,7 @@ class OnPolicyConfig:
     smoothness_norm: str = "squared"
     complete_episodes: bool = False
     scale_returns: bool = False
+    actor_ema_decay: float = 0.0
     network: NetworkConfig = field(default_factory=NetworkConfig)
 
     def __post_init__(self) -> None:
@@ -99,6 +105,8 @@ class OnPolicyConfig:
             value = getattr(self, name)
             if not (is_finite_number(value) and value >= 0.0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if not (is_finite_number(self.actor_ema_decay) and 0.0 <= self.actor_ema_decay < 1.0):
+            raise ValueError(f"actor_ema_decay must be in [0, 1), got {self.actor_ema_decay!r}")
         if self.smoothness_norm not in SMOOTHNESS_NORMS:
             raise ValueError(
                 f"smoothness_norm must be one of {sorted(SMOOTHNESS_NORMS)}, "

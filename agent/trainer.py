@@ -29,6 +29,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from torch import nn
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from agent.a2c import A2C, A2CConfig
 from agent.networks import ActorCritic, NetworkConfig
@@ -130,6 +132,14 @@ class Trainer:
         self.return_scaler = (
             ReturnScaler(config.num_envs, config.gamma) if config.scale_returns else None
         )
+        # The delivered policy's weights (OnPolicyConfig.actor_ema_decay); a copy draws nothing.
+        self.averaged_actor = (
+            AveragedModel(
+                self.model.actor, multi_avg_fn=get_ema_multi_avg_fn(config.actor_ema_decay)
+            )
+            if config.actor_ema_decay > 0.0
+            else None
+        )
         self.generator = torch.Generator().manual_seed(seed)
         self.algorithm = (
             PPO(self.model, config, self.generator)
@@ -169,6 +179,8 @@ class Trainer:
                     group["lr"] = fraction * self.config.learning_rate
             rollout, stats = self._collector.collect(on_step)
             losses = self.algorithm.update(rollout)
+            if self.averaged_actor is not None:
+                self.averaged_actor.update_parameters(self.model.actor)
             self.global_step += self.config.batch_size
             self.updates += 1
             record = {
@@ -193,6 +205,9 @@ class Trainer:
             "global_step": self.global_step,
             "updates": self.updates,
             "model": self.model.state_dict(),
+            "averaged_actor": None
+            if self.averaged_actor is None
+            else self.averaged_actor.state_dict(),
             "optimizer": self.algorithm.optimizer.state_dict(),
             "normalizer": self.normalizer.state_tensors(),
             "return_scaler": None
@@ -222,6 +237,8 @@ class Trainer:
         config = make_config(state["algo"], **state["config"])
         trainer = cls(envs, state["algo"], config, state["seed"], shaping=shaping)
         trainer.model.load_state_dict(state["model"])
+        if trainer.averaged_actor is not None:
+            trainer.averaged_actor.load_state_dict(state["averaged_actor"])
         trainer.algorithm.optimizer.load_state_dict(state["optimizer"])
         trainer.normalizer.load_state_dict(state["normalizer"])
         if trainer.return_scaler is not None:
@@ -232,15 +249,21 @@ class Trainer:
         trainer.history = list(state["history"])
         return trainer
 
+    @property
+    def policy_actor(self) -> nn.Module:
+        """The actor a policy file gets: the averaged one where the config keeps an average."""
+        return self.model.actor if self.averaged_actor is None else self.averaged_actor.module
+
     def save_policy(self, path: str | Path, **metadata: Any) -> Path:
-        """Write the actor and the normaliser as a policy file (see :mod:`agent.policy`)."""
+        """Write :attr:`policy_actor` and the normaliser as a policy file (see
+        :mod:`agent.policy`)."""
         space = self.envs.single_action_space
         # A Box's bounds; on/off actions (MultiBinary) lie in [0, 1].
         low = np.asarray(getattr(space, "low", np.zeros(space.shape)))
         high = np.asarray(getattr(space, "high", np.ones(space.shape)))
         return save_policy(
             path,
-            self.model.actor,
+            self.policy_actor,
             self.config.network,
             self.normalizer,
             low,

@@ -209,13 +209,21 @@ def test_checkpoints_restore_every_state_bit_for_bit_and_resume_deterministicall
         assert scaled.count > 64  # one update of the statistics per env step
         np.testing.assert_array_equal(restored_scaled.var, scaled.var)
         assert restored_scaled.count == scaled.count
+    if config.actor_ema_decay > 0.0:
+        averages = trainer.averaged_actor.state_dict(), restored.averaged_actor.state_dict()
+        assert int(averages[1]["n_averaged"]) == 2
+        for a, b in zip(*(average.values() for average in averages), strict=True):
+            assert torch.equal(a, b)
 
     def resume_and_train() -> list[torch.Tensor]:
         resumed = Trainer.from_checkpoint(path, envs)
         resumed.train(total_steps=128)
         assert resumed.global_step == 128
         assert resumed.updates == 4
-        return [p.detach().clone() for p in resumed.model.parameters()]
+        return [p.detach().clone() for p in (*resumed.model.parameters(), *policy(resumed))]
+
+    def policy(trainer: Trainer) -> list[torch.Tensor]:
+        return list(trainer.policy_actor.parameters())
 
     first, second = resume_and_train(), resume_and_train()
     assert all(torch.equal(a, b) for a, b in zip(first, second, strict=True))
@@ -223,6 +231,45 @@ def test_checkpoints_restore_every_state_bit_for_bit_and_resume_deterministicall
         torch.equal(a, b) for a, b in zip(first, restored.model.parameters(), strict=True)
     )
     envs.close()
+
+
+def test_the_delivered_policy_averages_the_actors_weights_and_leaves_training_unchanged(
+    tmp_path,
+):
+    decay, updates = 0.9, 5
+
+    def trained(actor_ema_decay: float) -> tuple[Trainer, list[list[torch.Tensor]]]:
+        envs = short_envs(2)
+        config = make_config("a2c", num_envs=2, n_steps=16, actor_ema_decay=actor_ema_decay)
+        trainer, weights = Trainer(envs, "a2c", config), []
+        trainer.train(
+            config.batch_size * updates,
+            lambda _: weights.append(
+                [p.detach().clone() for p in trainer.model.actor.parameters()]
+            ),
+        )
+        envs.close()
+        return trainer, weights
+
+    (plain, weights), (averaging, _) = trained(0.0), trained(decay)
+    for a, b in zip(plain.model.parameters(), averaging.model.parameters(), strict=True):
+        assert torch.equal(a, b)  # the average is a side copy: every training bit is the same
+    expected = weights[0]  # the first update's weights, then one step of the average per update
+    for step in weights[1:]:
+        expected = [decay * e + (1.0 - decay) * w for e, w in zip(expected, step, strict=True)]
+    delivered = load_policy(averaging.save_policy(tmp_path / "averaged.pt")).actor
+    for e, d, w in zip(expected, delivered.parameters(), weights[-1], strict=True):
+        torch.testing.assert_close(d, e)
+        assert not torch.equal(d, w)
+    current = load_policy(plain.save_policy(tmp_path / "plain.pt")).actor
+    for c, w in zip(current.parameters(), weights[-1], strict=True):
+        assert torch.equal(c, w)
+
+
+@pytest.mark.parametrize("decay", [1.0, -0.1, float("nan"), float("inf")])
+def test_a_bad_averaging_decay_is_refused(decay):
+    with pytest.raises(ValueError, match="actor_ema_decay"):
+        make_config("a2c", actor_ema_decay=decay)
 
 
 def test_settings_overrides_merge_nested_settings_key_by_key():
