@@ -233,14 +233,16 @@ C172_ON_POLICY_SETTINGS: dict[str, Any] = {
 # A2C clips each network apart (one joint clip let the critic's growing error set the clipped
 # norm) and steps at a constant 1e-3: annealed, 5 of 10 seeds stopped below the criterion. At a
 # constant rate all 10 met it, and the deterministic policy kept jumping in and out of it from
-# one check to the next (4 of 10 ended out): the policy delivered is the average of the actor's
-# weights over about the last 500 updates (64 k steps), which holds it.
+# one check to the next (4 of 10 ended out). The policy delivered is the average of the actor's
+# weights over about the last 500 updates (64 k steps), which smooths the jumps, and once an
+# evaluation meets the criterion the rate falls tenfold, which stops the slow drift away.
 C172_A2C_SETTINGS: dict[str, Any] = {
     **C172_ON_POLICY_SETTINGS,
     "anneal_lr": False,
     "learning_rate": 1e-3,
     "clip_each_network": True,
     "actor_ema_decay": 0.998,
+    "criterion_lr_factor": 0.1,
 }
 
 # Each drone algorithm's training budget (`make drone-policies`, bench/drone.py).

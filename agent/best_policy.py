@@ -16,6 +16,14 @@ from agent.trainer import Trainer
 
 BEST_POLICY_NAME = "best.pt"
 EVALUATIONS_NAME = "evaluations.json"
+# The seed task's criterion, over 20 seeded S1 episodes (seeds 0-19): no crash, and at least
+# this much of the time within the band.
+CRITERION_EPISODES = 20
+CRITERION_IN_BAND_PCT = 95.0
+
+
+def meets_criterion(crashes: int, in_band_pct: float) -> bool:
+    return crashes == 0 and in_band_pct >= CRITERION_IN_BAND_PCT
 
 
 @dataclass
@@ -23,7 +31,9 @@ class BestPolicy:
     """Every ``every`` steps the deterministic policy flies ``episodes`` seeded S1 episodes (seeds
     0 ..), and the best so far is kept as ``folder / BEST_POLICY_NAME``: fewest crashes, then
     most time in band, as Stable-Baselines3's ``EvalCallback`` keeps its best model. Every
-    evaluation is appended to ``folder / EVALUATIONS_NAME``, from which a resumed run goes on."""
+    evaluation is appended to ``folder / EVALUATIONS_NAME``, from which a resumed run goes on.
+    An evaluation of at least :data:`CRITERION_EPISODES` that meets the criterion tells the
+    trainer (:meth:`agent.trainer.Trainer.criterion_met`)."""
 
     folder: Path
     every: int
@@ -63,6 +73,10 @@ class BestPolicy:
             "crashes": figures.crashes,
             "in_band_pct": figures.in_band_pct,
         }
+        if self.episodes >= CRITERION_EPISODES and meets_criterion(
+            figures.crashes, figures.in_band_pct
+        ):
+            trainer.criterion_met()
         record["best"] = all(self.score(record) > self.score(e) for e in self.evaluations)
         self.evaluations.append(record)
         atomic_write_text(json.dumps(self.evaluations), self.folder / EVALUATIONS_NAME)

@@ -71,6 +71,11 @@ class OnPolicyConfig:
     every update with this decay (Polyak-Ruppert averaging); training itself is unchanged. At
     a constant learning rate the weights keep moving about the optimum, and the deterministic
     policy with them; their average moves far less (docs/agent.md, "A2C on every seed").
+    ``criterion_lr_factor`` multiplies the learning rate from the first update after an
+    evaluation of the delivered policy meets the seed task's criterion
+    (:meth:`agent.trainer.Trainer.criterion_met`; called by ``skybridge agent train
+    --eval-every`` and the benches' checks), as a step decay on a validation figure does: a
+    learner that needs a large step to find the criterion then takes small ones that keep it.
     """
 
     num_envs: int = 16
@@ -89,6 +94,7 @@ class OnPolicyConfig:
     complete_episodes: bool = False
     scale_returns: bool = False
     actor_ema_decay: float = 0.0
+    criterion_lr_factor: float = 1.0
     network: NetworkConfig = field(default_factory=NetworkConfig)
 
     def __post_init__(self) -> None:
@@ -107,6 +113,9 @@ class OnPolicyConfig:
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if not (is_finite_number(self.actor_ema_decay) and 0.0 <= self.actor_ema_decay < 1.0):
             raise ValueError(f"actor_ema_decay must be in [0, 1), got {self.actor_ema_decay!r}")
+        factor = self.criterion_lr_factor
+        if not (is_finite_number(factor) and 0.0 < factor <= 1.0):
+            raise ValueError(f"criterion_lr_factor must be in (0, 1], got {factor!r}")
         if self.smoothness_norm not in SMOOTHNESS_NORMS:
             raise ValueError(
                 f"smoothness_norm must be one of {sorted(SMOOTHNESS_NORMS)}, "

@@ -148,6 +148,7 @@ class Trainer:
         )
         self.global_step = 0
         self.updates = 0
+        self.criterion_step: int | None = None  # when an evaluation first met the criterion
         self.history: list[dict[str, Any]] = []
         self.shaping = shaping
         self._collector: RolloutCollector | None = None
@@ -173,10 +174,8 @@ class Trainer:
             )
         while self.global_step < total_steps and not should_stop():
             started = time.perf_counter()
-            if self.config.anneal_lr:
-                fraction = 1.0 - self.global_step / total_steps
-                for group in self.algorithm.optimizer.param_groups:
-                    group["lr"] = fraction * self.config.learning_rate
+            for group in self.algorithm.optimizer.param_groups:
+                group["lr"] = self.learning_rate(total_steps)
             rollout, stats = self._collector.collect(on_step)
             losses = self.algorithm.update(rollout)
             if self.averaged_actor is not None:
@@ -194,6 +193,23 @@ class Trainer:
             if on_update is not None:
                 on_update(record)
 
+    def learning_rate(self, total_steps: int) -> float:
+        """The next update's rate: annealed to 0 at ``total_steps`` with ``anneal_lr``, and
+        times ``criterion_lr_factor`` once the criterion has been met."""
+        rate = self.config.learning_rate
+        if self.config.anneal_lr:
+            rate *= 1.0 - self.global_step / total_steps
+        if self.criterion_step is not None:
+            rate *= self.config.criterion_lr_factor
+        return rate
+
+    def criterion_met(self) -> None:
+        """Say that an evaluation of the delivered policy met the seed task's criterion
+        (:func:`agent.best_policy.meets_criterion`): the first call applies
+        ``criterion_lr_factor`` from the next update on; later calls change nothing."""
+        if self.criterion_step is None:
+            self.criterion_step = self.global_step
+
     # -- checkpoints and policies ---------------------------------------------------------------
 
     def state_dict(self) -> dict[str, Any]:
@@ -204,6 +220,7 @@ class Trainer:
             "seed": self.seed,
             "global_step": self.global_step,
             "updates": self.updates,
+            "criterion_step": self.criterion_step,
             "model": self.model.state_dict(),
             "averaged_actor": None
             if self.averaged_actor is None
@@ -246,6 +263,7 @@ class Trainer:
         torch.set_rng_state(state["torch_rng"])
         trainer.generator.set_state(state["shuffle_rng"])
         trainer.global_step, trainer.updates = state["global_step"], state["updates"]
+        trainer.criterion_step = state.get("criterion_step")  # absent from older checkpoints
         trainer.history = list(state["history"])
         return trainer
 

@@ -46,6 +46,7 @@ from rich.table import Table
 
 import sim
 from agent.agent_sims import AGENT_SIMS, c172_seed_task_shaping
+from agent.best_policy import CRITERION_EPISODES, CRITERION_IN_BAND_PCT, meets_criterion
 from agent.evaluation import SCENARIOS, PolicySpec, evaluate, evaluate_suite, render_tables
 from agent.policy import load_policy
 from agent.trainer import Trainer, make_config, merge_settings, parse_overrides
@@ -53,8 +54,7 @@ from bridge.client import RemoteVectorEnv
 from bridge.session import open_session
 
 TASK = "hold-short"
-CRITERION_SEEDS = list(range(20))
-CRITERION_IN_BAND_PCT = 95.0
+CRITERION_SEEDS = list(range(CRITERION_EPISODES))
 
 
 # rl-baselines3-zoo's tuned settings (hyperparams/a2c.yml and ppo.yml, "BipedalWalker-v3": a
@@ -171,7 +171,7 @@ def check(
             loader=load_any,
         ).figures
     run.checks.append((steps, figures.crashes, figures.in_band_pct))
-    met = figures.crashes == 0 and figures.in_band_pct >= CRITERION_IN_BAND_PCT
+    met = meets_criterion(figures.crashes, figures.in_band_pct)
     if met and run.criterion_s is None:
         run.criterion_s, run.criterion_steps = clock.elapsed(), steps
     print(
@@ -217,6 +217,8 @@ def train_ours(run: Run, algo: str, envs: gym.vector.VectorEnv, args: argparse.N
                 lambda p: trainer.save_policy(p.with_suffix(".pt")),
                 args.eval_workers,
             )
+            if met:
+                trainer.criterion_met()
             done = met and not args.full_budget
 
     trainer.train(args.budget, on_update, should_stop=lambda: done)
