@@ -16,7 +16,9 @@ Writes into the run folder (default ``runs/train-<algo>-<time>``):
   :func:`agent.load_policy`;
 * ``curves.png`` and ``history.json``: return, time in band and losses per update;
 * with ``--eval-every STEPS`` (the C172): ``best.pt``, the best of the deterministic policy's
-  evaluations in S1 every STEPS steps, and ``evaluations.json``, every evaluation.
+  evaluations in S1 every STEPS steps, and ``evaluations.json``, every evaluation. The first
+  evaluation that meets the seed task's criterion also applies the learner's
+  ``criterion_lr_factor`` (:class:`agent.onpolicy.OnPolicyConfig`).
 
 Each update's figures are published on the bus as ``TrainingMetrics`` on
 ``<prefix>/agent/<name>/metrics``.
@@ -50,7 +52,12 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from agent import maddpg
 from agent.agent_sims import AGENT_SIMS, parse_agent_sim
-from agent.best_policy import BEST_POLICY_NAME, BestPolicy
+from agent.best_policy import (
+    BEST_POLICY_NAME,
+    CRITERION_EPISODES,
+    CRITERION_IN_BAND_PCT,
+    BestPolicy,
+)
 from agent.governor import GovernedVectorEnv
 from agent.plots import plot_training
 from agent.residual import ResidualVectorEnv
@@ -156,7 +163,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         metavar="STEPS",
         help=f"c172: every STEPS steps fly the deterministic policy in S1 and keep the best as "
-        f"DIR/{BEST_POLICY_NAME} (fewest crashes, then most time in band)",
+        f"DIR/{BEST_POLICY_NAME} (fewest crashes, then most time in band); the first of at "
+        f"least {CRITERION_EPISODES} episodes that meets the seed task's criterion (0 crashes, "
+        f">= {CRITERION_IN_BAND_PCT:.0f} %% in band) applies the learner's "
+        "criterion_lr_factor",
     )
     parser.add_argument(
         "--eval-episodes",

@@ -266,6 +266,35 @@ def test_the_delivered_policy_averages_the_actors_weights_and_leaves_training_un
         assert torch.equal(c, w)
 
 
+def test_the_rate_falls_by_its_factor_once_the_criterion_is_met_and_a_checkpoint_keeps_it(
+    tmp_path,
+):
+    envs = short_envs(2)
+    config = make_config("a2c", num_envs=2, n_steps=16, criterion_lr_factor=0.1)
+    trainer = Trainer(envs, "a2c", config)
+    rates: list[float] = []
+
+    def on_update(record: dict) -> None:
+        rates.append(trainer.algorithm.optimizer.param_groups[0]["lr"])
+        if record["update"] == 2:
+            trainer.criterion_met()
+            trainer.criterion_met()  # only the first call counts
+
+    trainer.train(32 * 4, on_update)
+    assert rates == pytest.approx([7e-4, 7e-4, 7e-5, 7e-5])
+    assert trainer.criterion_step == 64
+    restored = Trainer.from_checkpoint(trainer.save_checkpoint(tmp_path / "c.pt"), envs)
+    assert restored.criterion_step == 64
+    assert restored.learning_rate(total_steps=1000) == pytest.approx(7e-5)
+    envs.close()
+
+
+@pytest.mark.parametrize("factor", [0.0, 1.5, float("nan")])
+def test_a_bad_criterion_rate_factor_is_refused(factor):
+    with pytest.raises(ValueError, match="criterion_lr_factor"):
+        make_config("a2c", criterion_lr_factor=factor)
+
+
 @pytest.mark.parametrize("decay", [1.0, -0.1, float("nan"), float("inf")])
 def test_a_bad_averaging_decay_is_refused(decay):
     with pytest.raises(ValueError, match="actor_ema_decay"):
