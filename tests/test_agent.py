@@ -141,11 +141,13 @@ def test_short_training_measurably_improves_the_return(tmp_path, algo):
     assert after > before + 5.0, (before, after)
 
 
-@pytest.mark.timeout(600)  # about 140 s here: the suite's 180 s is for tests that should be fast
+@pytest.mark.timeout(600)  # 130-190 s here: the suite's 180 s is for tests that should be fast
 @pytest.mark.parametrize("seed", [0, 1])
 def test_a2c_learns_the_seed_tasks_heading_hold_on_every_seed_tried(tmp_path, seed):
     # A loose version of bench/seed_sweep.py's criterion, inside the suite's time: the C172's
-    # A2C, 300 k steps on the seed task (about 140 s). Heading comes first (docs/agent.md, "A2C
+    # A2C, 400 k steps on the seed task (about 130-190 s). Its policy averages the weights of the
+    # last 64 k steps or so, so it lags the weights themselves: at 300 k, seed 1's was 11-24 deg
+    # off. Heading comes first (docs/agent.md, "A2C
     # on every seed"); after one update the policy ends these episodes 52-106 deg off heading.
     torch.set_num_threads(1)
     agent_sim = AGENT_SIMS["c172"]
@@ -159,7 +161,7 @@ def test_a2c_learns_the_seed_tasks_heading_hold_on_every_seed_tried(tmp_path, se
         shaping=c172_seed_task_shaping,
         magnitudes=agent_sim.magnitudes,
     )
-    trainer.train(total_steps=300_000)
+    trainer.train(total_steps=400_000)
     envs.close()
     policy = load_policy(trainer.save_policy(tmp_path / "a2c.pt"))
     flights = [gym.make(sim.C172_ENV_ID, task="hold-short") for _ in range(8)]
