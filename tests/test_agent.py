@@ -147,8 +147,8 @@ def test_a2c_learns_the_seed_tasks_heading_hold_on_every_seed_tried(tmp_path, se
     # A loose version of bench/seed_sweep.py's criterion, inside the suite's time: the C172's
     # A2C, 400 k steps on the seed task (about 130-190 s). Its policy averages the weights of the
     # last 64 k steps or so, so it lags the weights themselves: at 300 k, seed 1's was 11-24 deg
-    # off. Heading comes first (docs/agent.md, "A2C
-    # on every seed"); after one update the policy ends these episodes 52-106 deg off heading.
+    # off. Heading comes first (docs/agent.md, "A2C on every seed"); after one update the policy
+    # ends these episodes 52-106 deg off heading.
     torch.set_num_threads(1)
     agent_sim = AGENT_SIMS["c172"]
     envs = gym.make_vec(sim.C172_ENV_ID, 16, vectorization_mode="sync", task="hold-short")
@@ -222,10 +222,8 @@ def test_checkpoints_restore_every_state_bit_for_bit_and_resume_deterministicall
         resumed.train(total_steps=128)
         assert resumed.global_step == 128
         assert resumed.updates == 4
-        return [p.detach().clone() for p in (*resumed.model.parameters(), *policy(resumed))]
-
-    def policy(trainer: Trainer) -> list[torch.Tensor]:
-        return list(trainer.policy_actor.parameters())
+        delivered = resumed.policy_actor.parameters()
+        return [p.detach().clone() for p in (*resumed.model.parameters(), *delivered)]
 
     first, second = resume_and_train(), resume_and_train()
     assert all(torch.equal(a, b) for a, b in zip(first, second, strict=True))
