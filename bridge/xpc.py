@@ -22,16 +22,20 @@ DREF  none                                   the controls, the throttle and the 
                                              datarefs are written; others are ignored
                                              and counted
 GETD  RESP                                   ``get``, through :data:`DATAREFS`; unknown
-                                             datarefs get an empty row, as the plugin
+                                             datarefs get an empty row, as the plugin;
+                                             a count of 0 repeats the client's last GETD
 TEXT  none                                   kept (``last_text``)
 ====  =====================================  ===========================================
 
-Every reply goes to the request's source address (or the port its ``CONN`` chose). A
-datagram of the wrong length, an unknown header, a non-finite value or a bad string is
-dropped and counted as malformed; a well-formed request the bridge refuses (a position out of
-range, an aircraft it does not host) is counted as rejected. Nothing stops the adapter but
-SIGINT / SIGTERM. The X-Plane CTRL order is pitch, roll, yaw, throttle (0..1); the bus's is
-aileron, elevator, rudder, throttle (-1..1, see ``sim/c172.py``).
+Every reply goes to the request's source address (or the port its ``CONN`` chose). An
+aircraft number the bridge does not host (up to the plugin's 20) is an empty multiplayer
+slot, as in X-Plane: GETP and GETC read zeros until POSI and CTRL write it, and then read back
+exactly what was written; nothing flies there and SIMU pauses nothing. A datagram of the wrong
+length, an unknown header, a non-finite value or a bad string is dropped and counted as
+malformed; a well-formed request the bridge refuses (a position out of range, an aircraft
+number from 20, a GETD repeat with nothing to repeat) is counted as rejected. Nothing stops
+the adapter but SIGINT / SIGTERM. The X-Plane CTRL order is pitch, roll, yaw, throttle
+(0..1); the bus's is aileron, elevator, rudder, throttle (-1..1, see ``sim/c172.py``).
 """
 
 from __future__ import annotations
@@ -42,7 +46,9 @@ import math
 import socket
 import struct
 import threading
+from collections import OrderedDict
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
@@ -70,6 +76,7 @@ log = logging.getLogger(__name__)
 DEFAULT_PORT = 49009
 SENTINEL = -998.0
 MAX_AIRCRAFT = 20  # the plugin's multiplayer tables
+MAX_CLIENTS = 256  # the client addresses remembered (CONN ports, last GETD), oldest dropped
 
 Telemetry = dict[str, Any]
 # Each dataref the adapter reads: its values from a telemetry record (X-Plane units and sizes).
@@ -164,6 +171,34 @@ def _finite(*values: float) -> None:
         raise Malformed("non-finite value")
 
 
+def _keep_given(held: list[float], values: list[float]) -> None:
+    """Overwrite ``held`` with each value of ``values`` that is not the sentinel."""
+    for i, value in enumerate(values):
+        if _given(value):
+            held[i] = value
+
+
+class _Clients(OrderedDict):
+    """A per-client-address table that forgets its oldest entry past :data:`MAX_CLIENTS`, so
+    datagrams from ever new ports cannot grow it without bound."""
+
+    def __setitem__(self, key: Any, value: Any) -> None:
+        super().__setitem__(key, value)
+        self.move_to_end(key)
+        if len(self) > MAX_CLIENTS:
+            self.popitem(last=False)
+
+
+@dataclass
+class EmptySlot:
+    """An aircraft number the bridge does not host: it keeps what POSI and CTRL write (XPC
+    units; the pose as latitude, longitude, altitude m, pitch, roll, heading) and flies none
+    of it, as X-Plane's unused multiplayer slots."""
+
+    pose: list[float] = field(default_factory=lambda: [0.0] * 6)
+    controls: list[float] = field(default_factory=lambda: [0.0] * 4)
+
+
 class XpcServer:
     """Serves XPC on ``host:port`` for the instances of ``bridge``; call :meth:`serve`."""
 
@@ -200,7 +235,9 @@ class XpcServer:
         self.count = min(self.info.count, MAX_AIRCRAFT)
         self.controls = [list(NEUTRAL) for _ in range(self.count)]
         self.paused = [False] * self.count
-        self.reply_ports: dict[tuple[str, int], int] = {}
+        self.reply_ports: dict[tuple[str, int], int] = _Clients()
+        self.last_getd: dict[tuple[str, int], list[str]] = _Clients()
+        self.empty_slots = {ac: EmptySlot() for ac in range(self.count, MAX_AIRCRAFT)}
         self.counts = {
             "handled": 0,
             "replies": 0,
@@ -284,9 +321,17 @@ class XpcServer:
     # -- bus calls ------------------------------------------------------------------------------
 
     def _aircraft(self, ac: int) -> int:
+        """``ac`` if the bridge hosts it; else Rejected."""
         if not 0 <= ac < self.count:
             raise Rejected(f"no aircraft {ac}: bridge {self.info.bridge} hosts {self.count}")
         return ac
+
+    def _empty_slot(self, ac: int) -> EmptySlot | None:
+        """The empty slot ``ac`` names, ``None`` for a hosted aircraft; Rejected past the
+        plugin's slots."""
+        if not 0 <= ac < MAX_AIRCRAFT:
+            raise Rejected(f"no aircraft {ac}: XPC numbers aircraft 0 to {MAX_AIRCRAFT - 1}")
+        return self.empty_slots.get(ac)
 
     def _query(self, ac: int, verb: str, request: Message, reply_type: type[Message]) -> Any:
         key = self.keys.instance_verb(self._aircraft(ac), verb)
@@ -301,10 +346,12 @@ class XpcServer:
 
     def _put_controls(self, ac: int, values: list[float]) -> None:
         """Hold ``values`` (XPC pitch, roll, yaw, throttle; -998 keeps) on aircraft ``ac``."""
-        held = self.controls[self._aircraft(ac)]
-        for i, value in enumerate(values):
-            if _given(value):
-                held[i] = value
+        slot = self._empty_slot(ac)
+        if slot is not None:
+            _keep_given(slot.controls, values)
+            return
+        held = self.controls[ac]
+        _keep_given(held, values)
         pitch, roll, yaw, throttle = held
         action = [roll, pitch, yaw, 2.0 * throttle - 1.0]
         self._ctrl[ac].put(encode(Control(action=[max(-1.0, min(1.0, a)) for a in action])))
@@ -327,10 +374,10 @@ class XpcServer:
         if value in (0, 1, 2):
             for ac in range(self.count):
                 self._pause(ac, not self.paused[ac] if value == 2 else value == 1)
-        elif 100 <= value < 100 + MAX_AIRCRAFT:
-            self._pause(self._aircraft(value - 100), True)
-        elif 200 <= value < 200 + MAX_AIRCRAFT:
-            self._pause(self._aircraft(value - 200), False)
+        elif 100 <= value < 100 + MAX_AIRCRAFT or 200 <= value < 200 + MAX_AIRCRAFT:
+            ac = value % 100
+            if self._empty_slot(ac) is None:
+                self._pause(ac, value < 200)
         else:
             raise Malformed(f"SIMU value {value}")
 
@@ -346,7 +393,10 @@ class XpcServer:
     def _getc(self, data: bytes, source: tuple[str, int]) -> bytes:
         if len(data) != 6:
             raise Malformed("GETC is 6 bytes")
-        ac = self._aircraft(data[5])
+        ac = data[5]
+        slot = self._empty_slot(ac)
+        if slot is not None:
+            return _CTRL.pack(b"CTRL", *slot.controls, 0, 0.0, ac, 0.0)
         return _CTRL.pack(b"CTRL", *self.controls[ac], 1, 0.0, ac, 0.0)
 
     def _posi(self, data: bytes, source: tuple[str, int]) -> None:
@@ -355,6 +405,10 @@ class XpcServer:
             raise Malformed("POSI is 34 or 46 bytes")
         _, ac, lat, lon, alt_m, pitch, roll, heading, _gear = layout.unpack(data)
         _finite(lat, lon, alt_m, pitch, roll, heading)
+        slot = self._empty_slot(ac)
+        if slot is not None:
+            _keep_given(slot.pose, [lat, lon, alt_m, pitch, roll, heading])
+            return
         # The sentinel is tested on the values as sent, before any conversion: -998 % 360
         # would be a heading of 82 deg.
         pose = {
@@ -371,12 +425,13 @@ class XpcServer:
         }
         if pose:
             self._query(ac, "set", SetPoseRequest(**pose), SetPoseReply)
-        else:
-            self._aircraft(ac)
 
     def _getp(self, data: bytes, source: tuple[str, int]) -> bytes:
         if len(data) != 6:
             raise Malformed("GETP is 6 bytes")
+        slot = self._empty_slot(data[5])
+        if slot is not None:
+            return self.getp.pack(b"POSI", 0, *slot.pose, 0.0)
         t = self._telemetry(data[5], list(_GETP_FIELDS))
         lat, lon, alt_ft, pitch, roll, heading = (t[f] for f in _GETP_FIELDS)
         # Byte 5 is the gear handle (down: 1), as the plugin sends it; gear deploy 1.0.
@@ -407,6 +462,11 @@ class XpcServer:
         names = [name for name, _ in _rows(data, 6, with_values=False)]
         if len(names) != data[5]:
             raise Malformed(f"GETD says {data[5]} datarefs, has {len(names)}")
+        if not names:  # the plugin's "repeat my last request"
+            names = self.last_getd.get(source)
+            if names is None:
+                raise Rejected("GETD repeat before any GETD from this client")
+        self.last_getd[source] = names
         telemetry = self._telemetry(0) if any(n in DATAREFS for n in names) else {}
         rows = [self._dataref(name, telemetry) for name in names]
         reply = bytearray(struct.pack("<4sxB", b"RESP", len(rows)))

@@ -211,7 +211,7 @@ def test_pauses_controls_and_places_the_aircraft(router_endpoint, hosted):
         assert wait_until(lambda: server.last_text == "hello from XPC")
         assert server.counts["ignored_drefs"] == 1
         client.posi(95.0, 0.0, 1000.0, 0.0, 0.0, 0.0, ac=1)  # latitude out of range: refused
-        client.pause(105)  # no aircraft 5
+        client.posi(47.0, -122.0, 1000.0, 0.0, 0.0, 0.0, ac=20)  # past the plugin's slots
         assert wait_until(lambda: server.counts["rejected"] == 2)
         assert server.counts["malformed"] == 0
 
@@ -241,6 +241,53 @@ def test_posi_sentinels_keep_their_values_before_any_conversion(router_endpoint,
         assert after["heading_true_deg"] == pytest.approx(before["heading_true_deg"], abs=0.5)
         assert after["latitude_deg"] == pytest.approx(before["latitude_deg"], abs=1e-6)
         assert server.counts["malformed"] == server.counts["rejected"] == 0
+
+
+def test_an_unhosted_aircraft_is_an_empty_slot_that_reads_back_what_was_written(
+    router_endpoint, hosted
+):
+    """Aircraft 2-19 of a two-aircraft bridge answer as X-Plane's unused multiplayer slots:
+    zeros, then exactly what POSI and CTRL wrote (-998 keeps), flying none of it."""
+    with serving(router_endpoint, hosted) as (server, client, (first, second), _):
+        assert client.getp(5) == (0.0,) * 7
+        assert client.getc(5) == (0.0, 0.0, 0.0, 0.0, 0, 0.0, 5, 0.0)
+        before = [probe.telemetry(["latitude_deg", "roll_deg"]) for probe in (first, second)]
+        client.posi(47.25, -122.5, 2500.0, 1.5, -2.25, 200.0, ac=5)
+        client.posi(NO_CHANGE, NO_CHANGE, 2400.0, *[NO_CHANGE] * 3, ac=5, legacy=True)
+        assert client.getp(5)[:6] == (47.25, -122.5, 2400.0, 1.5, -2.25, 200.0)
+        client.ctrl(0.25, NO_CHANGE, -0.5, 0.75, ac=5)
+        assert client.getc(5)[:4] == (0.25, 0.0, -0.5, 0.75)
+        client.pause(105)  # accepted, and nothing to pause
+        assert client.getc(19)[6] == 19  # the last slot
+        after = [probe.telemetry(["latitude_deg", "roll_deg"]) for probe in (first, second)]
+        for old, new in zip(before, after, strict=True):
+            assert new["latitude_deg"] == pytest.approx(old["latitude_deg"], abs=0.01)
+            assert abs(new["roll_deg"]) < 10.0  # neither hosted aircraft took the controls
+        assert client.getc(0)[:4] == (0.0, 0.0, 0.0, 0.5)
+        assert server.counts["rejected"] == server.counts["malformed"] == 0
+
+
+def test_getd_of_no_datarefs_repeats_the_clients_last_request(router_endpoint, hosted):
+    """The plugin's GETD with a count of 0 repeats that client's previous GETD; before any, it
+    has nothing to answer."""
+    with serving(router_endpoint, hosted) as (server, client, _, _):
+        other = XpcClient(server.address[1], timeout=0.5)
+        try:
+            other.send(struct.pack("<4sxB", b"GETD", 0))
+            with pytest.raises(TimeoutError):
+                other.receive()
+            assert server.counts["rejected"] == 1
+            names = ["sim/flightmodel/position/elevation", "sim/time/total_running_time_sec"]
+            first = client.getd(names)
+            other.getd(["sim/flightmodel/engine/ENGN_running"])
+            repeated = client.getd([])  # a count of 0: this client's last request
+            assert [len(row) for row in repeated] == [1, 1]
+            assert repeated[0][0] == pytest.approx(first[0][0], abs=15.0)
+            assert repeated[1][0] >= first[1][0]  # the clock read again, not a cached reply
+            assert other.getd([]) == [(1.0, *[0.0] * 7)]  # the other client's own request
+        finally:
+            other.close()
+        assert server.counts["malformed"] == 0
 
 
 def test_conn_moves_the_replies_to_another_port(router_endpoint, hosted):
