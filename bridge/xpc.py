@@ -27,6 +27,18 @@ GETD  RESP                                   ``get``, through :data:`DATAREFS`; 
 TEXT  none                                   kept (``last_text``)
 ====  =====================================  ===========================================
 
+On a real-time bridge the aircraft free-run as X-Plane's do. On a lockstep bridge the
+client's loop makes the time, so a gym written for X-Plane runs as fast as its own code and
+the same ``seed`` flies the same flight: an aircraft moves exactly one agent step (the
+bridge's, 0.1 s by default) when a step is due and the client reads it (GETD, GETP) or pauses
+it (SIMU, the pause dataref). Controls sent while it is not paused (CTRL, the control
+datarefs) make a step due, and so does a resume; what was sent until the step is what it
+flies. So the pause-per-step loop (resume, CTRL, pause, read) and the free-running one (CTRL,
+read) both take one step per turn, and reading twice moves nothing. The first episode of
+aircraft ``ac`` is reset with ``seed + ac``. When an episode ends the aircraft holds still
+where it ended; a failure reads as X-Plane's crash (``has_crashed`` 1, on the ground, the
+engine stopped) until a POSI places the aircraft, which starts a new episode there.
+
 Every reply goes to the request's source address (or the port its ``CONN`` chose). An
 aircraft number the bridge does not host (up to the plugin's 20) is an empty multiplayer
 slot, as in X-Plane: GETP and GETC read zeros until POSI and CTRL write it, and then read back
@@ -64,8 +76,12 @@ from bridge.protocol import (
     PauseReply,
     PauseRequest,
     ProtocolError,
+    ResetReply,
+    ResetRequest,
     SetPoseReply,
     SetPoseRequest,
+    StepReply,
+    StepRequest,
     decode,
     encode,
     payload_bytes,
@@ -79,6 +95,13 @@ MAX_AIRCRAFT = 20  # the plugin's multiplayer tables
 MAX_CLIENTS = 256  # the client addresses remembered (CONN ports, last GETD), oldest dropped
 
 Telemetry = dict[str, Any]
+
+
+def _engine(value: float) -> list[float]:
+    """An X-Plane per-engine array (8 engines): the C172's one engine, then zeros."""
+    return [float(value)] + [0.0] * 7
+
+
 # Each dataref the adapter reads: its values from a telemetry record (X-Plane units and sizes).
 DATAREFS: dict[str, Callable[[Telemetry], list[float]]] = {
     "sim/flightmodel/position/latitude": lambda t: [t["latitude_deg"]],
@@ -115,6 +138,8 @@ DATAREFS: dict[str, Callable[[Telemetry], list[float]]] = {
     "sim/flightmodel/controls/vstab2_rud1def": lambda t: [t["rudder_deg"]],
     "sim/flightmodel2/gear/on_ground": lambda t: [float(t["on_ground"])] * 3,  # three wheels
     "sim/flightmodel/failures/onground_any": lambda t: [float(t["on_ground"])],
+    "sim/flightmodel/failures/onground_all": lambda t: [float(t["on_ground"])],
+    "sim/flightmodel2/misc/has_crashed": lambda t: [0.0],
     "sim/flightmodel/engine/ENGN_running": lambda t: _engine(float(t["engine_rpm"] > 300.0)),
     "sim/flightmodel/engine/ENGN_thro": lambda t: _engine(t["throttle"]),
     "sim/cockpit2/engine/indicators/engine_speed_rpm": lambda t: _engine(t["engine_rpm"]),
@@ -126,6 +151,15 @@ DATAREFS: dict[str, Callable[[Telemetry], list[float]]] = {
     "sim/flightmodel/controls/sbrkrqst": lambda t: [0.0],
     # No flight plan on the bus, so no GPS destination (the gym env reads this every step).
     "sim/cockpit2/radios/indicators/gps_dme_distance_nm": lambda t: [0.0],
+}
+# What a crashed aircraft reads instead (a lockstep flight that ended in a failure), as X-Plane
+# shows a crash: on the ground, engine stopped, until the client places it again.
+CRASHED_DATAREFS: dict[str, list[float]] = {
+    "sim/flightmodel2/misc/has_crashed": [1.0],
+    "sim/flightmodel/failures/onground_any": [1.0],
+    "sim/flightmodel/failures/onground_all": [1.0],
+    "sim/flightmodel2/gear/on_ground": [1.0] * 3,
+    "sim/flightmodel/engine/ENGN_running": _engine(0.0),
 }
 # The held controls (XPC order and units), readable and writable.
 CONTROL_DATAREFS = {
@@ -146,11 +180,6 @@ _POSI = {34: struct.Struct("<4sxBfffffff"), 46: struct.Struct("<4sxBdddffff")}
 GETP_SIZES = tuple(sorted(_POSI))  # the GETP reply layouts a server can answer with
 _CTRL = struct.Struct("<4sxffffbfBf")  # the 31-byte form; 26 and 27 bytes are its prefixes
 _CTRL_VALUES = struct.Struct("<ffffbf")
-
-
-def _engine(value: float) -> list[float]:
-    """An X-Plane per-engine array (8 engines): the C172's one engine, then zeros."""
-    return [float(value)] + [0.0] * 7
 
 
 class Malformed(ValueError):
@@ -190,6 +219,16 @@ class _Clients(OrderedDict):
 
 
 @dataclass
+class LockstepFlight:
+    """A hosted aircraft's state on a lockstep bridge, where the client's loop makes time:
+    ``due`` is set by controls and resumes, and the next read or pause takes the step."""
+
+    due: bool = False
+    ended: str = ""  # why the episode ended ("" while it flies): the aircraft holds still
+    crashed: bool = False  # ended by a failure (not the bridge's episode time limit)
+
+
+@dataclass
 class EmptySlot:
     """An aircraft number the bridge does not host: it keeps what POSI and CTRL write (XPC
     units; the pose as latitude, longitude, altitude m, pitch, roll, heading) and flies none
@@ -212,6 +251,7 @@ class XpcServer:
         sim: str = "c172",
         prefix: str = DEFAULT_PREFIX,
         discover_timeout: float = 5.0,
+        seed: int | None = None,
     ) -> None:
         if getp_size not in _POSI:
             raise ValueError(f"GETP replies are 34 or 46 bytes, not {getp_size}")
@@ -235,6 +275,10 @@ class XpcServer:
         self.count = min(self.info.count, MAX_AIRCRAFT)
         self.controls = [list(NEUTRAL) for _ in range(self.count)]
         self.paused = [False] * self.count
+        self.lockstep = self.info.mode == "lockstep"
+        self.flights = [LockstepFlight() for _ in range(self.count)]
+        self.seed = seed
+        self.resets = [0] * self.count  # the episodes this adapter started, per aircraft
         self.reply_ports: dict[tuple[str, int], int] = _Clients()
         self.last_getd: dict[tuple[str, int], list[str]] = _Clients()
         self.empty_slots = {ac: EmptySlot() for ac in range(self.count, MAX_AIRCRAFT)}
@@ -245,6 +289,7 @@ class XpcServer:
             "rejected": 0,
             "unsupported": 0,
             "ignored_drefs": 0,
+            "steps": 0,  # lockstep: agent steps the client's loop took
             "errors": 0,
             "bad_events": 0,  # bus events that did not decode: dropped
         }
@@ -270,6 +315,8 @@ class XpcServer:
         except ProtocolError:
             self.counts["bad_events"] += 1
             return
+        if self.lockstep:
+            return  # the client's own pauses make its time, not the bridge's
         if event.kind in ("pause", "resume") and event.instance < self.count:
             self.paused[event.instance] = event.kind == "pause"
 
@@ -338,23 +385,75 @@ class XpcServer:
         return self.bus.query_all([(self.info.bridge, key, request)], reply_type)[0]
 
     def _telemetry(self, ac: int, fields: list[str] | None = None) -> Telemetry:
+        """Aircraft ``ac``'s telemetry, after the lockstep step the client's loop is due."""
+        if self.lockstep:
+            self._take_due_step(self._aircraft(ac))
         return self._query(ac, "get", GetRequest(fields=fields), GetReply).values[0]
 
-    def _pause(self, ac: int, paused: bool) -> None:
-        reply = self._query(ac, "pause", PauseRequest(paused=paused), PauseReply)
-        self.paused[ac] = reply.paused[0]
+    def _set_paused(self, ac: int, paused: bool) -> None:
+        """SIMU or the pause dataref on hosted aircraft ``ac``. A real-time bridge pauses it; on
+        a lockstep bridge a resume makes a step due, and a pause takes it."""
+        if not self.lockstep:
+            reply = self._query(ac, "pause", PauseRequest(paused=paused), PauseReply)
+            self.paused[ac] = reply.paused[0]
+            return
+        if paused:
+            self._take_due_step(ac)
+        else:
+            self.flights[ac].due = True
+        self.paused[ac] = paused
+
+    def _action(self, ac: int) -> list[float]:
+        """The held XPC controls of ``ac`` as the bus's action (clipped to [-1, 1])."""
+        pitch, roll, yaw, throttle = self.controls[ac]
+        return [max(-1.0, min(1.0, a)) for a in (roll, pitch, yaw, 2.0 * throttle - 1.0)]
 
     def _put_controls(self, ac: int, values: list[float]) -> None:
-        """Hold ``values`` (XPC pitch, roll, yaw, throttle; -998 keeps) on aircraft ``ac``."""
+        """Hold ``values`` (XPC pitch, roll, yaw, throttle; -998 keeps) on aircraft ``ac``:
+        put on a real-time bridge; on a lockstep one, flown by the step they make due."""
         slot = self._empty_slot(ac)
         if slot is not None:
             _keep_given(slot.controls, values)
             return
-        held = self.controls[ac]
-        _keep_given(held, values)
-        pitch, roll, yaw, throttle = held
-        action = [roll, pitch, yaw, 2.0 * throttle - 1.0]
-        self._ctrl[ac].put(encode(Control(action=[max(-1.0, min(1.0, a)) for a in action])))
+        _keep_given(self.controls[ac], values)
+        if self.lockstep:
+            self.flights[ac].due = self.flights[ac].due or not self.paused[ac]
+        else:
+            self._ctrl[ac].put(encode(Control(action=self._action(ac))))
+
+    # -- lockstep: the client's loop makes time ---------------------------------------------
+
+    def _query_flying(self, ac: int, verb: str, request: Message, reply_type: type[Message]):
+        """A query that needs an episode under way: on an instance that has none (never reset,
+        or ended), start one and ask again. The first episode this adapter starts on ``ac`` is
+        seeded ``seed + ac``; later ones continue its generator, so a seed fixes them all."""
+        try:
+            return self._query(ac, verb, request, reply_type)
+        except BridgeError as exc:
+            if exc.code != "not_reset":
+                raise
+        seed = None if self.seed is None or self.resets[ac] else self.seed + ac
+        self._query(ac, "reset", ResetRequest(seeds=[seed]), ResetReply)
+        self.resets[ac] += 1
+        self.flights[ac] = LockstepFlight()
+        return self._query(ac, verb, request, reply_type)
+
+    def _take_due_step(self, ac: int) -> None:
+        """Move ``ac`` one agent step if one is due and it flies; an episode that ends holds
+        the aircraft where it ended (a crash reads as one) until a POSI places it."""
+        flight = self.flights[ac]
+        due, flight.due = flight.due, False
+        if not due or flight.ended:
+            return
+        request = StepRequest(actions=[self._action(ac)])
+        reply = self._query_flying(ac, "step", request, StepReply)
+        flight = self.flights[ac]  # a new one if the step had to start an episode
+        self.counts["steps"] += 1
+        if reply.terminated[0] or reply.truncated[0]:
+            info = reply.infos[0]
+            flight.ended = info.get("termination_reason") or info.get("truncation_reason", "")
+            flight.crashed = bool(reply.terminated[0])
+            log.info("xpc: aircraft %d: the episode ended (%s)", ac, flight.ended or "?")
 
     # -- messages -------------------------------------------------------------------------------
 
@@ -373,11 +472,11 @@ class XpcServer:
         value = data[5]
         if value in (0, 1, 2):
             for ac in range(self.count):
-                self._pause(ac, not self.paused[ac] if value == 2 else value == 1)
+                self._set_paused(ac, not self.paused[ac] if value == 2 else value == 1)
         elif 100 <= value < 100 + MAX_AIRCRAFT or 200 <= value < 200 + MAX_AIRCRAFT:
             ac = value % 100
             if self._empty_slot(ac) is None:
-                self._pause(ac, value < 200)
+                self._set_paused(ac, value < 200)
         else:
             raise Malformed(f"SIMU value {value}")
 
@@ -423,7 +522,10 @@ class XpcServer:
             )
             if _given(value)
         }
-        if pose:
+        if pose and self.lockstep:  # a POSI is how an XPC client resets a crashed aircraft
+            self._query_flying(ac, "set", SetPoseRequest(**pose), SetPoseReply)
+            self.flights[ac] = LockstepFlight(due=self.flights[ac].due)
+        elif pose:
             self._query(ac, "set", SetPoseRequest(**pose), SetPoseReply)
 
     def _getp(self, data: bytes, source: tuple[str, int]) -> bytes:
@@ -452,7 +554,7 @@ class XpcServer:
                 self._put_controls(0, controls)
             elif name == PAUSE_DATAREF:
                 for ac, value in enumerate(values[: self.count]):
-                    self._pause(ac, value != 0.0)
+                    self._set_paused(ac, value != 0.0)
             else:
                 self.counts["ignored_drefs"] += 1
 
@@ -475,6 +577,8 @@ class XpcServer:
         return bytes(reply)
 
     def _dataref(self, name: str, telemetry: Telemetry) -> list[float]:
+        if self.flights[0].crashed and name in CRASHED_DATAREFS:
+            return CRASHED_DATAREFS[name]
         if name in DATAREFS:
             return [float(v) for v in DATAREFS[name](telemetry)]
         if name in CONTROL_DATAREFS:

@@ -44,6 +44,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="GETP reply: 34 bytes (floats, every client reads it; default) or 46 (doubles, "
         "the plugin since v1.3-rc6)",
     )
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="on a lockstep bridge: seed the first episode of aircraft ac with SEED + ac "
+        "(later ones follow from it), so a gym's runs repeat exactly (default: unseeded)",
+    )
     parser.add_argument("--sim", default="c172", help="sim of the bridge")
     add_service_name_argument(parser, "xpc")
     add_bus_arguments(parser)
@@ -63,7 +70,14 @@ def run(args: argparse.Namespace) -> int:
         stack.callback(session.close)
         try:
             server = xpc.XpcServer(
-                session, args.bridge, args.host, args.port, args.getp_size, args.sim, args.prefix
+                session,
+                args.bridge,
+                args.host,
+                args.port,
+                args.getp_size,
+                args.sim,
+                args.prefix,
+                seed=args.seed,
             )
         except (LookupError, ValueError, RuntimeError) as exc:
             return error(console, exc)
@@ -72,7 +86,9 @@ def run(args: argparse.Namespace) -> int:
         stack.callback(stop_on_signals(server.stop))
         host, port = server.address
         console.print(
-            f"xpc: bridge {server.info.bridge} ({server.count} aircraft) on udp {host}:{port}"
+            f"xpc: bridge {server.info.bridge} ({server.count} aircraft, {server.info.mode}: "
+            f"{'the client loop makes the time' if server.lockstep else 'free-running'}) on "
+            f"udp {host}:{port}"
         )
         try:
             server.serve()

@@ -304,6 +304,106 @@ def test_conn_moves_the_replies_to_another_port(router_endpoint, hosted):
             other.close()
 
 
+# What GYM_XPLANE_ML's step reads after its pause (adderbyte/GYM_XPLANE_ML, envs/
+# xplane_envBase.py), in its order: the state variables, then one getDREF each.
+GYM_STATE = [f"sim/flightmodel/position/local_v{axis}" for axis in "xyz"]
+GYM_SINGLES = [
+    "sim/cockpit2/radios/indicators/gps_dme_distance_nm",
+    "sim/flightmodel/position/P",
+    "sim/flightmodel/position/Q",
+    "sim/flightmodel/position/R",
+    "sim/flightmodel/controls/hstab1_elv2def",
+    "sim/flightmodel/controls/vstab2_rud1def",
+    "sim/time/total_running_time_sec",
+    "sim/flightmodel2/gear/on_ground",
+    "sim/flightmodel/engine/ENGN_running",
+]
+
+
+def gym_step(client: XpcClient, action: tuple[float, float, float, float]) -> dict:
+    """GYM_XPLANE_ML's step as datagrams: getCTRL, resume, sendCTRL, pause, then its reads."""
+    client.getc()
+    client.pause(0)
+    client.ctrl(*action)
+    client.pause(1)
+    state = client.getd(GYM_STATE)
+    posi = client.getp()
+    singles = {name: client.getd([name])[0] for name in GYM_SINGLES}
+    crashed = client.getd(["sim/flightmodel2/misc/has_crashed"])[0][0]
+    return {"state": state, "posi": posi, "crashed": crashed, **singles}
+
+
+@contextlib.contextmanager
+def lockstep_xpc(router_endpoint, hosted, name: str, seed: int):
+    hosted(name, 1)
+    with contextlib.ExitStack() as stack:
+        session = open_session(connect=[router_endpoint])
+        stack.callback(session.close)
+        server, _ = stack.enter_context(serving_xpc(session, name, seed=seed))
+        client = XpcClient(server.address[1])
+        stack.callback(client.close)
+        yield server, client
+
+
+CLOCK = "sim/time/total_running_time_sec"
+
+
+def test_a_lockstep_bridge_moves_one_agent_step_per_turn_of_the_clients_loop(
+    router_endpoint, hosted
+):
+    """GYM_XPLANE_ML's pause-per-step loop and a free-running one (CTRL, reads) each take
+    exactly one 0.1 s step per turn, however long the client takes; the same seed flies the
+    same flight on a fresh bridge and adapter."""
+    flights = []
+    for name in ("lockstep-a", "lockstep-b"):
+        with lockstep_xpc(router_endpoint, hosted, name, seed=11) as (server, client):
+            flight = [gym_step(client, (0.0625, -0.125, 0.0, 0.75)) for _ in range(15)]
+            clocks = [step[CLOCK][0] for step in flight]
+            assert clocks == pytest.approx([0.1 * k for k in range(1, 16)], abs=1e-4)
+            assert server.counts["steps"] == 15
+            time.sleep(0.3)  # wall time moves nothing
+            assert client.getd([CLOCK])[0][0] == pytest.approx(1.5, abs=1e-4)
+            client.pause(0)  # free-running: one step per CTRL, taken at the next read
+            for k in range(1, 4):
+                client.ctrl(NO_CHANGE, 0.25, NO_CHANGE, NO_CHANGE)
+                client.ctrl(NO_CHANGE, 0.375, NO_CHANGE, NO_CHANGE)  # coalesced: the latest flies
+                first, second = client.getd([CLOCK])[0][0], client.getd([CLOCK])[0][0]
+                assert first == second == pytest.approx(1.5 + 0.1 * k, abs=1e-4)
+            assert client.getc()[:4] == (0.0625, 0.375, 0.0, 0.75)
+            assert flight[-1]["posi"][4] < -1.0  # left roll held for 1.5 s: banking left
+            assert server.counts["malformed"] == server.counts["rejected"] == 0
+            flights.append([(step["posi"], step["state"]) for step in flight])
+    assert flights[0] == flights[1]
+
+
+def test_a_lockstep_crash_holds_until_a_posi_places_the_aircraft(router_endpoint, hosted):
+    """Full nose-down at full throttle ends the flight in a failure: the aircraft then reads
+    as X-Plane's crash (has_crashed, on the ground, engine stopped) and holds still, turn
+    after turn, until a POSI places it, which starts a new flight there."""
+    with lockstep_xpc(router_endpoint, hosted, "lockstep-crash", seed=2) as (server, client):
+        for _ in range(600):
+            step = gym_step(client, (-1.0, 0.0, 0.0, 1.0))
+            if step["crashed"]:
+                break
+        assert step["crashed"] == 1.0
+        assert step["sim/flightmodel2/gear/on_ground"] == (1.0, 1.0, 1.0)
+        assert step["sim/flightmodel/engine/ENGN_running"][0] == 0.0
+        assert client.getd(["sim/flightmodel/failures/onground_any"]) == [(1.0,)]
+        held = gym_step(client, (0.0, 0.0, 0.0, 0.5))
+        assert held["posi"] == step["posi"]
+        assert held[CLOCK] == step[CLOCK]
+        steps = server.counts["steps"]
+
+        client.posi(47.45, -122.31, 2000.0, 0.0, 0.0, 164.0)
+        placed = gym_step(client, (0.0, 0.0, 0.0, 0.6))
+        assert placed["crashed"] == 0.0
+        assert placed["sim/flightmodel/engine/ENGN_running"][0] == 1.0
+        assert placed["posi"][2] == pytest.approx(2000.0, abs=5.0)
+        assert placed[CLOCK][0] == pytest.approx(0.1, abs=1e-4)  # a new flight's first step
+        assert server.counts["steps"] == steps + 1
+        assert server.counts["malformed"] == server.counts["rejected"] == 0
+
+
 HEADERS = [b"CONN", b"SIMU", b"CTRL", b"GETC", b"POSI", b"GETP", b"DREF", b"GETD", b"TEXT"]
 datagrams = st.one_of(
     st.binary(max_size=80),
