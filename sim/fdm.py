@@ -205,6 +205,9 @@ class FlightDynamics:
         with open(self._ic_path, "w") as f:
             f.write(state.to_ic_xml())
         self.fdm.load_ic(self._ic_path, False)
+        # JSBSim's sea-level altitude (position/h-sl-ft, what the env reports) is not the
+        # WGS84 height the ECEF position holds (5 ppm apart at 37 deg): set it as given.
+        self.fdm["ic/h-sl-ft"] = state.altitude_ft
         # Wind belongs to the initial conditions: a trim re-runs them and would drop it otherwise.
         # These setters keep the ground velocity; JSBSim's direction is where the wind blows to.
         self.fdm["ic/vw-mag-fps"] = state.wind_speed_kts * FPS_PER_KT
