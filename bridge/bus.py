@@ -147,15 +147,20 @@ class Bus:
     def query_all(
         self,
         calls: Sequence[tuple[str, str, Message | None]],
-        reply_type: type[Message],
+        reply_type: type[Message] | Sequence[type[Message]],
         return_exceptions: bool = False,
     ) -> list[Any]:
-        """Send every ``(bridge, key, request)`` at once, then collect the replies in order.
+        """Send every ``(bridge, key, request)`` at once, then collect the replies in order,
+        each decoded as ``reply_type`` (or as its own entry of a sequence of them). A bridge
+        serves its queries in the order they come, so calls to one bridge run in order.
 
         Every reply is collected before anything is raised, so a failure on one bridge never
         hides what the others did. With ``return_exceptions`` a failed call's entry is its
         exception instead.
         """
+        reply_types = [reply_type] * len(calls) if isinstance(reply_type, type) else reply_type
+        if len(reply_types) != len(calls):
+            raise ValueError(f"{len(reply_types)} reply types for {len(calls)} calls")
         alive = self.alive()
         pending = [
             (
@@ -167,11 +172,11 @@ class Bus:
             for bridge, key, request in calls
         ]
         results: list[Any] = []
-        for bridge, handler in pending:
+        for (bridge, handler), expected in zip(pending, reply_types, strict=True):
             try:
                 if handler is None:
                     raise BridgeLost(bridge)
-                results.append(self._collect(bridge, handler, reply_type))
+                results.append(self._collect(bridge, handler, expected))
             except (BridgeLost, BridgeError, BridgeRejected, TimeoutError) as exc:
                 results.append(exc)
         if not return_exceptions:

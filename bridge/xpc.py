@@ -13,8 +13,8 @@ SIMU  none                                   ``pause``: 0 resume all, 1 pause al
                                              100+ac pause one, 200+ac resume one
 CTRL  none (26, 27 or 31 bytes)              a ``Control`` put on the instance's ``ctrl``
                                              key (flies on a real-time bridge); -998
-                                             keeps a value, gear / flaps / speedbrake
-                                             are ignored (fixed gear, no flaps)
+                                             keeps a value; gear, flaps and speedbrake
+                                             are held and read back, not flown
 GETC  CTRL, 31 bytes                         the controls last put
 POSI  none (34 or 46 bytes)                  ``set``; -998 keeps a value, altitude in m
 GETP  POSI, 34 bytes (46 with --getp-size)   ``get`` of the position and attitude
@@ -80,6 +80,7 @@ from bridge.protocol import (
     ResetRequest,
     SetPoseReply,
     SetPoseRequest,
+    States,
     StepReply,
     StepRequest,
     decode,
@@ -93,6 +94,9 @@ DEFAULT_PORT = 49009
 SENTINEL = -998.0
 MAX_AIRCRAFT = 20  # the plugin's multiplayer tables
 MAX_CLIENTS = 256  # the client addresses remembered (CONN ports, last GETD), oldest dropped
+# How long a read waits for the state a move publishes (it comes right after the move's reply)
+# before asking the bridge instead.
+STATE_WAIT_S = 0.05
 
 Telemetry = dict[str, Any]
 
@@ -146,9 +150,6 @@ DATAREFS: dict[str, Callable[[Telemetry], list[float]]] = {
     "sim/flightmodel/engine/ENGN_tacrad": lambda t: _engine(t["engine_rpm"] * math.pi / 30),
     "sim/time/total_running_time_sec": lambda t: [t["time_s"]],
     "sim/time/total_flight_time_sec": lambda t: [t["time_s"]],
-    "sim/cockpit/switches/gear_handle_status": lambda t: [1.0],  # fixed gear, always down
-    "sim/flightmodel/controls/flaprqst": lambda t: [0.0],  # no flaps on the bus
-    "sim/flightmodel/controls/sbrkrqst": lambda t: [0.0],
     # No flight plan on the bus, so no GPS destination (the gym env reads this every step).
     "sim/cockpit2/radios/indicators/gps_dme_distance_nm": lambda t: [0.0],
 }
@@ -160,6 +161,22 @@ CRASHED_DATAREFS: dict[str, list[float]] = {
     "sim/flightmodel/failures/onground_all": [1.0],
     "sim/flightmodel2/gear/on_ground": [1.0] * 3,
     "sim/flightmodel/engine/ENGN_running": _engine(0.0),
+}
+# The requests CTRL carries beyond the four controls, held per aircraft and read back as
+# written (index into the held gear handle, flaps, speedbrake); none of them flies: the bus
+# carries four controls (fixed gear, no flaps or speedbrake on its C172).
+SWITCH_DATAREFS = {
+    "sim/cockpit/switches/gear_handle_status": 0,
+    "sim/flightmodel/controls/flaprqst": 1,
+    "sim/flightmodel/controls/sbrkrqst": 2,
+}
+HOSTED_SWITCHES = (1.0, 0.0, 0.0)  # gear down (fixed), flaps and speedbrake retracted
+
+# Cockpit settings X-Plane holds for any aircraft and the C172 on the bus has no use for:
+# written by DREF, read back as written (their defaults until then).
+COCKPIT_DATAREFS: dict[str, tuple[float, ...]] = {
+    "sim/cockpit/autopilot/altitude": (0.0,),
+    "sim/cockpit2/switches/panel_brightness_ratio": (1.0,) * 4,
 }
 # The held controls (XPC order and units), readable and writable.
 CONTROL_DATAREFS = {
@@ -207,6 +224,21 @@ def _keep_given(held: list[float], values: list[float]) -> None:
             held[i] = value
 
 
+def _check_switches(values: list[float]) -> None:
+    """Rejected unless a given gear is 0 (up) to 1 (down): GETC and GETP send the handle as a
+    byte. Flaps and speedbrake hold any value, as X-Plane's do (NASA's tests write -1.5)."""
+    gear = values[0]
+    if _given(gear) and not 0.0 <= gear <= 1.0:
+        raise Rejected(f"gear {gear} outside 0 (up) .. 1 (down)")
+
+
+def _switch_write(name: str, value: float) -> list[float]:
+    """The switches a DREF write of ``name`` (one of :data:`SWITCH_DATAREFS`) sets."""
+    switches = [SENTINEL] * 3
+    switches[SWITCH_DATAREFS[name]] = value
+    return switches
+
+
 class _Clients(OrderedDict):
     """A per-client-address table that forgets its oldest entry past :data:`MAX_CLIENTS`, so
     datagrams from ever new ports cannot grow it without bound."""
@@ -231,11 +263,13 @@ class LockstepFlight:
 @dataclass
 class EmptySlot:
     """An aircraft number the bridge does not host: it keeps what POSI and CTRL write (XPC
-    units; the pose as latitude, longitude, altitude m, pitch, roll, heading) and flies none
-    of it, as X-Plane's unused multiplayer slots."""
+    units; the pose as latitude, longitude, altitude m, pitch, roll, heading, gear deploy;
+    the switches as :data:`SWITCH_DATAREFS`) and flies none of it, as X-Plane's unused
+    multiplayer slots."""
 
-    pose: list[float] = field(default_factory=lambda: [0.0] * 6)
+    pose: list[float] = field(default_factory=lambda: [0.0] * 7)
     controls: list[float] = field(default_factory=lambda: [0.0] * 4)
+    switches: list[float] = field(default_factory=lambda: [0.0] * 3)
 
 
 class XpcServer:
@@ -274,11 +308,20 @@ class XpcServer:
         self.keys = self.bus.keys(self.info.bridge)
         self.count = min(self.info.count, MAX_AIRCRAFT)
         self.controls = [list(NEUTRAL) for _ in range(self.count)]
+        self.switches = [list(HOSTED_SWITCHES) for _ in range(self.count)]
+        self.cockpit = {name: list(values) for name, values in COCKPIT_DATAREFS.items()}
         self.paused = [False] * self.count
         self.lockstep = self.info.mode == "lockstep"
         self.flights = [LockstepFlight() for _ in range(self.count)]
         self.seed = seed
         self.resets = [0] * self.count  # the episodes this adapter started, per aircraft
+        # Each aircraft's telemetry as of its latest move (see _telemetry): None until known.
+        self.latest: list[Telemetry | None] = [None] * self.count
+        self._posed: list[Telemetry | None] = [None] * self.count  # real time: awaited POSI
+        # Real time: controls put since the latest state came (the bridge flies them from its
+        # next tick; until then X-Plane would already show them, so the reads do).
+        self._commanded = [False] * self.count
+        self._latest_changed = threading.Condition()
         self.reply_ports: dict[tuple[str, int], int] = _Clients()
         self.last_getd: dict[tuple[str, int], list[str]] = _Clients()
         self.empty_slots = {ac: EmptySlot() for ac in range(self.count, MAX_AIRCRAFT)}
@@ -290,6 +333,7 @@ class XpcServer:
             "unsupported": 0,
             "ignored_drefs": 0,
             "steps": 0,  # lockstep: agent steps the client's loop took
+            "state_reads": 0,  # reads answered from the published state, not a query
             "errors": 0,
             "bad_events": 0,  # bus events that did not decode: dropped
         }
@@ -301,8 +345,15 @@ class XpcServer:
         self._events = session.declare_subscriber(
             self.keys.instance_verb("*", "event"), self._on_event
         )
+        self._states = (
+            None
+            if self.lockstep
+            else session.declare_subscriber(self.keys.verb("state"), self._on_states)
+        )
 
     def close(self) -> None:
+        if self._states is not None:
+            self._states.undeclare()
         self._events.undeclare()
         for publisher in self._ctrl:
             publisher.undeclare()
@@ -319,6 +370,26 @@ class XpcServer:
             return  # the client's own pauses make its time, not the bridge's
         if event.kind in ("pause", "resume") and event.instance < self.count:
             self.paused[event.instance] = event.kind == "pause"
+
+    def _on_states(self, sample: zenoh.Sample) -> None:
+        try:
+            message = decode(payload_bytes(sample.payload), States)
+        except ProtocolError:
+            self.counts["bad_events"] += 1
+            return
+        with self._latest_changed:
+            for state in message.states:
+                ac = state.instance
+                if ac >= self.count:
+                    continue
+                posed = self._posed[ac]
+                if posed is not None:
+                    if state.telemetry != posed:
+                        continue  # put before this adapter's POSI
+                    self._posed[ac] = None
+                self.latest[ac] = state.telemetry
+                self._commanded[ac] = False
+            self._latest_changed.notify_all()
 
     # -- the loop -------------------------------------------------------------------------------
 
@@ -384,11 +455,70 @@ class XpcServer:
         key = self.keys.instance_verb(self._aircraft(ac), verb)
         return self.bus.query_all([(self.info.bridge, key, request)], reply_type)[0]
 
-    def _telemetry(self, ac: int, fields: list[str] | None = None) -> Telemetry:
-        """Aircraft ``ac``'s telemetry, after the lockstep step the client's loop is due."""
+    def _telemetry(self, ac: int) -> Telemetry:
+        """Aircraft ``ac``'s telemetry, as X-Plane's datarefs hold the last frame's values.
+
+        On a lockstep bridge, after the step the client's loop is due: each move of the
+        adapter's reads the state it left in the same round trip (:meth:`_move`), and the
+        adapter is the aircraft's only pilot. On a real-time bridge: the latest state the
+        bridge published; after a POSI, the one it published for the pose (at most
+        :data:`STATE_WAIT_S` away: the bridge puts it right after the reply). Until a state is
+        known, or if none comes in time, the read asks the bridge: a query, never a stale
+        answer."""
+        self._aircraft(ac)
         if self.lockstep:
-            self._take_due_step(self._aircraft(ac))
-        return self._query(ac, "get", GetRequest(fields=fields), GetReply).values[0]
+            self._take_due_step(ac)
+        wait_s = 0.0 if self.lockstep else STATE_WAIT_S
+        with self._latest_changed:
+            if self._latest_changed.wait_for(lambda: self.latest[ac] is not None, wait_s):
+                self.counts["state_reads"] += 1
+                return self.latest[ac]
+        telemetry = self._query(ac, "get", GetRequest(), GetReply).values[0]
+        with self._latest_changed:
+            if self.latest[ac] is None:
+                self.latest[ac], self._posed[ac] = telemetry, None
+        return telemetry
+
+    def _move(self, ac: int, verb: str, request: Message, reply_type: type[Message]) -> Any:
+        """A query that moves aircraft ``ac`` (a step or a POSI), keeping what reads answer
+        after it up to date (see :meth:`_telemetry`)."""
+        if not self.lockstep:
+            reply = self._query(ac, verb, request, reply_type)
+            posed = reply.values[0]
+            with self._latest_changed:
+                if self.latest[ac] != posed:  # its state has not come yet: await it
+                    self.latest[ac], self._posed[ac] = None, posed
+            return reply
+        try:
+            reply, telemetry = self._query_then_get(ac, verb, request, reply_type)
+        except BridgeError as exc:
+            if exc.code != "not_reset":
+                raise
+            self._start_episode(ac)
+            reply, telemetry = self._query_then_get(ac, verb, request, reply_type)
+        with self._latest_changed:
+            self.latest[ac] = telemetry
+        return reply
+
+    def _query_then_get(
+        self, ac: int, verb: str, request: Message, reply_type: type[Message]
+    ) -> tuple[Any, Telemetry]:
+        """``verb`` on aircraft ``ac``, then a ``get`` of all its telemetry, in one round trip
+        (the bridge serves them in order)."""
+        key = self.keys.instance_verb(self._aircraft(ac), verb)
+        get_key = self.keys.instance_verb(ac, "get")
+        calls = [(self.info.bridge, key, request), (self.info.bridge, get_key, GetRequest())]
+        reply, got = self.bus.query_all(calls, [reply_type, GetReply])
+        return reply, got.values[0]
+
+    def _start_episode(self, ac: int) -> None:
+        """Reset lockstep aircraft ``ac``, which has no episode under way (never reset, or
+        ended). The first episode this adapter starts on ``ac`` is seeded ``seed + ac``; later
+        ones continue its generator, so a seed fixes them all."""
+        seed = None if self.seed is None or self.resets[ac] else self.seed + ac
+        self._query(ac, "reset", ResetRequest(seeds=[seed]), ResetReply)
+        self.resets[ac] += 1
+        self.flights[ac] = LockstepFlight(due=self.flights[ac].due)
 
     def _set_paused(self, ac: int, paused: bool) -> None:
         """SIMU or the pause dataref on hosted aircraft ``ac``. A real-time bridge pauses it; on
@@ -420,23 +550,9 @@ class XpcServer:
             self.flights[ac].due = self.flights[ac].due or not self.paused[ac]
         else:
             self._ctrl[ac].put(encode(Control(action=self._action(ac))))
+            self._commanded[ac] = True
 
     # -- lockstep: the client's loop makes time ---------------------------------------------
-
-    def _query_flying(self, ac: int, verb: str, request: Message, reply_type: type[Message]):
-        """A query that needs an episode under way: on an instance that has none (never reset,
-        or ended), start one and ask again. The first episode this adapter starts on ``ac`` is
-        seeded ``seed + ac``; later ones continue its generator, so a seed fixes them all."""
-        try:
-            return self._query(ac, verb, request, reply_type)
-        except BridgeError as exc:
-            if exc.code != "not_reset":
-                raise
-        seed = None if self.seed is None or self.resets[ac] else self.seed + ac
-        self._query(ac, "reset", ResetRequest(seeds=[seed]), ResetReply)
-        self.resets[ac] += 1
-        self.flights[ac] = LockstepFlight()
-        return self._query(ac, verb, request, reply_type)
 
     def _take_due_step(self, ac: int) -> None:
         """Move ``ac`` one agent step if one is due and it flies; an episode that ends holds
@@ -446,7 +562,7 @@ class XpcServer:
         if not due or flight.ended:
             return
         request = StepRequest(actions=[self._action(ac)])
-        reply = self._query_flying(ac, "step", request, StepReply)
+        reply = self._move(ac, "step", request, StepReply)
         flight = self.flights[ac]  # a new one if the step had to start an episode
         self.counts["steps"] += 1
         if reply.terminated[0] or reply.truncated[0]:
@@ -480,33 +596,50 @@ class XpcServer:
         else:
             raise Malformed(f"SIMU value {value}")
 
+    def _set_switches(self, ac: int, values: list[float]) -> None:
+        """Hold aircraft ``ac``'s gear handle, flaps and speedbrake (:data:`SWITCH_DATAREFS`;
+        -998 keeps one); a gear out of range refuses them all."""
+        _check_switches(values)
+        slot = self._empty_slot(ac)
+        _keep_given(self.switches[ac] if slot is None else slot.switches, values)
+
+    def _switches(self, ac: int) -> list[float]:
+        slot = self._empty_slot(ac)
+        return self.switches[ac] if slot is None else slot.switches
+
     def _ctrl_message(self, data: bytes, source: tuple[str, int]) -> None:
         if len(data) not in (26, 27, 31):
             raise Malformed("CTRL is 26, 27 or 31 bytes")
-        pitch, roll, yaw, throttle, _gear, flaps = _CTRL_VALUES.unpack_from(data, 5)
+        pitch, roll, yaw, throttle, gear, flaps = _CTRL_VALUES.unpack_from(data, 5)
         _finite(pitch, roll, yaw, throttle, flaps)
-        if len(data) == 31:
-            _finite(*struct.unpack_from("<f", data, 27))
-        self._put_controls(data[26] if len(data) > 26 else 0, [pitch, roll, yaw, throttle])
+        speedbrake = struct.unpack_from("<f", data, 27)[0] if len(data) == 31 else SENTINEL
+        _finite(speedbrake)
+        ac = data[26] if len(data) > 26 else 0
+        self._set_switches(ac, [SENTINEL if gear == -1 else float(gear), flaps, speedbrake])
+        self._put_controls(ac, [pitch, roll, yaw, throttle])
 
     def _getc(self, data: bytes, source: tuple[str, int]) -> bytes:
         if len(data) != 6:
             raise Malformed("GETC is 6 bytes")
         ac = data[5]
         slot = self._empty_slot(ac)
-        if slot is not None:
-            return _CTRL.pack(b"CTRL", *slot.controls, 0, 0.0, ac, 0.0)
-        return _CTRL.pack(b"CTRL", *self.controls[ac], 1, 0.0, ac, 0.0)
+        controls = self.controls[ac] if slot is None else slot.controls
+        gear, flaps, speedbrake = self._switches(ac)
+        return _CTRL.pack(b"CTRL", *controls, int(gear), flaps, ac, speedbrake)
 
     def _posi(self, data: bytes, source: tuple[str, int]) -> None:
         layout = _POSI.get(len(data))
         if layout is None:
             raise Malformed("POSI is 34 or 46 bytes")
-        _, ac, lat, lon, alt_m, pitch, roll, heading, _gear = layout.unpack(data)
-        _finite(lat, lon, alt_m, pitch, roll, heading)
+        _, ac, lat, lon, alt_m, pitch, roll, heading, gear = layout.unpack(data)
+        _finite(lat, lon, alt_m, pitch, roll, heading, gear)
+        if gear >= 0.0:  # the plugin sets the gear handle (and deploys it) from 0 up
+            self._set_switches(ac, [gear, SENTINEL, SENTINEL])
         slot = self._empty_slot(ac)
         if slot is not None:
             _keep_given(slot.pose, [lat, lon, alt_m, pitch, roll, heading])
+            if gear >= 0.0:
+                slot.pose[6] = gear
             return
         # The sentinel is tested on the values as sent, before any conversion: -998 % 360
         # would be a heading of 82 deg.
@@ -522,22 +655,24 @@ class XpcServer:
             )
             if _given(value)
         }
-        if pose and self.lockstep:  # a POSI is how an XPC client resets a crashed aircraft
-            self._query_flying(ac, "set", SetPoseRequest(**pose), SetPoseReply)
+        if pose:  # on a lockstep bridge, how an XPC client resets a crashed aircraft
+            self._move(ac, "set", SetPoseRequest(**pose), SetPoseReply)
             self.flights[ac] = LockstepFlight(due=self.flights[ac].due)
-        elif pose:
-            self._query(ac, "set", SetPoseRequest(**pose), SetPoseReply)
 
     def _getp(self, data: bytes, source: tuple[str, int]) -> bytes:
         if len(data) != 6:
             raise Malformed("GETP is 6 bytes")
-        slot = self._empty_slot(data[5])
+        ac = data[5]
+        handle = int(self._switches(ac)[0])  # byte 5, as the plugin sends it
+        slot = self._empty_slot(ac)
         if slot is not None:
-            return self.getp.pack(b"POSI", 0, *slot.pose, 0.0)
-        t = self._telemetry(data[5], list(_GETP_FIELDS))
+            return self.getp.pack(b"POSI", handle, *slot.pose)
+        t = self._telemetry(ac)
         lat, lon, alt_ft, pitch, roll, heading = (t[f] for f in _GETP_FIELDS)
-        # Byte 5 is the gear handle (down: 1), as the plugin sends it; gear deploy 1.0.
-        return self.getp.pack(b"POSI", 1, lat, lon, alt_ft * M_PER_FT, pitch, roll, heading, 1.0)
+        # The gear deploys 1.0: the C172's is fixed.
+        return self.getp.pack(
+            b"POSI", handle, lat, lon, alt_ft * M_PER_FT, pitch, roll, heading, 1.0
+        )
 
     def _dref(self, data: bytes, source: tuple[str, int]) -> None:
         writes = list(_rows(data, 5, with_values=True))
@@ -547,6 +682,9 @@ class XpcServer:
             _finite(*values)
             if not values:
                 raise Malformed(f"DREF {name} without values")
+        for name, values in writes:  # all checked before any is written
+            if name in SWITCH_DATAREFS:
+                _check_switches(_switch_write(name, values[0]))
         for name, values in writes:
             if name in CONTROL_DATAREFS or name == THROTTLE_DATAREF:
                 controls = [SENTINEL] * 4
@@ -555,6 +693,11 @@ class XpcServer:
             elif name == PAUSE_DATAREF:
                 for ac, value in enumerate(values[: self.count]):
                     self._set_paused(ac, value != 0.0)
+            elif name in SWITCH_DATAREFS:
+                self._set_switches(0, _switch_write(name, values[0]))
+            elif name in COCKPIT_DATAREFS:
+                held = self.cockpit[name]  # X-Plane writes an array from its first element
+                held[: len(values)] = values[: len(held)]
             else:
                 self.counts["ignored_drefs"] += 1
 
@@ -579,10 +722,16 @@ class XpcServer:
     def _dataref(self, name: str, telemetry: Telemetry) -> list[float]:
         if self.flights[0].crashed and name in CRASHED_DATAREFS:
             return CRASHED_DATAREFS[name]
+        if name == THROTTLE_DATAREF and self._commanded[0]:
+            return _engine(self.controls[0][3])
         if name in DATAREFS:
             return [float(v) for v in DATAREFS[name](telemetry)]
         if name in CONTROL_DATAREFS:
             return [self.controls[0][CONTROL_DATAREFS[name]]]
+        if name in SWITCH_DATAREFS:
+            return [self.switches[0][SWITCH_DATAREFS[name]]]
+        if name in COCKPIT_DATAREFS:
+            return list(self.cockpit[name])
         if name == PAUSE_DATAREF:
             return [float(p) for p in self.paused] + [0.0] * (MAX_AIRCRAFT - self.count)
         return []  # unknown: an empty row, as the plugin answers

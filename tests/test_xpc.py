@@ -267,6 +267,67 @@ def test_an_unhosted_aircraft_is_an_empty_slot_that_reads_back_what_was_written(
         assert server.counts["rejected"] == server.counts["malformed"] == 0
 
 
+def test_what_a_client_writes_reads_back_at_once_on_a_real_time_bridge(router_endpoint, hosted):
+    """As NASA's Tests.py checks X-Plane: a paused POSI reads back as written (GETP and the
+    position datarefs), and a CTRL's throttle reads back before the bridge's next tick."""
+    elevation, theta, throttle = (
+        "sim/flightmodel/position/elevation",
+        "sim/flightmodel/position/theta",
+        "sim/flightmodel/engine/ENGN_thro",
+    )
+    with serving(router_endpoint, hosted) as (_, client, (probe, _), _):
+        client.pause(100)
+        client.posi(37.524, -122.06899, 2500.0, 5.0, 7.0, 11.0)
+        lat, lon, alt_m, pitch, roll, heading, _ = client.getp(0)
+        assert (lat, lon) == (pytest.approx(37.524, abs=1e-5), pytest.approx(-122.06899, abs=1e-5))
+        assert (alt_m, pitch, roll, heading) == pytest.approx((2500.0, 5.0, 7.0, 11.0), abs=1e-4)
+        assert client.getd([elevation, theta]) == [(2500.0,), (5.0,)]
+        assert probe.telemetry(["altitude_ft"])["altitude_ft"] * FT == pytest.approx(2500.0)
+        client.pause(200)
+        client.ctrl(NO_CHANGE, NO_CHANGE, NO_CHANGE, 0.875)
+        assert client.getd([throttle])[0][0] == 0.875
+        assert wait_until(lambda: probe.telemetry(["throttle"])["throttle"] == 0.875)
+        assert client.getd([throttle])[0][0] == 0.875  # then as the bridge flies it
+
+
+def test_switches_and_cockpit_datarefs_read_back_what_was_written(router_endpoint, hosted):
+    """Gear handle, flaps and speedbrake (CTRL, POSI, DREF) and cockpit settings (DREF) are
+    held and read back as written, as X-Plane holds them; out of range, a write is refused
+    whole and changes nothing."""
+    gear, flaps, speedbrake = (
+        "sim/cockpit/switches/gear_handle_status",
+        "sim/flightmodel/controls/flaprqst",
+        "sim/flightmodel/controls/sbrkrqst",
+    )
+    altitude, brightness = (
+        "sim/cockpit/autopilot/altitude",
+        "sim/cockpit2/switches/panel_brightness_ratio",
+    )
+    with serving(router_endpoint, hosted) as (server, client, _, _):
+        assert client.getd([gear, flaps, speedbrake, altitude, brightness]) == [
+            (1.0,), (0.0,), (0.0,), (0.0,), (1.0,) * 4,
+        ]  # fmt: skip
+        client.send(
+            struct.pack("<4sxffffbfBf", b"CTRL", *[NO_CHANGE] * 4, 0, 0.5, 0, -0.5)
+        )  # 31 bytes: gear up, half flaps, speedbrake -0.5
+        assert client.getc(0)[4:] == (0, 0.5, 0, -0.5)
+        assert client.getd([gear, flaps, speedbrake]) == [(0.0,), (0.5,), (-0.5,)]
+        client.posi(*[NO_CHANGE] * 6)  # gear -1: unchanged
+        assert client.getd([gear]) == [(0.0,)]
+        client.dref(gear, [1.0])
+        client.dref(altitude, [4000.0])
+        client.dref(brightness, [0.25, 0.5])
+        assert client.getd([gear, altitude, brightness]) == [
+            (1.0,), (4000.0,), (0.25, 0.5, 1.0, 1.0),
+        ]  # fmt: skip
+        client.dref(gear, [3.0])  # the gear handle is up (0) or down (1)
+        client.send(struct.pack("<4sxffffbfB", b"CTRL", 0.5, 0.5, 0.5, 0.875, 5, 0.0, 0))
+        assert wait_until(lambda: server.counts["rejected"] == 2)
+        assert client.getd([gear, flaps]) == [(1.0,), (0.5,)]  # as before both
+        assert client.getc(0)[:4] == (0.0, 0.0, 0.0, 0.5)  # the refused CTRL moved nothing
+        assert server.counts["malformed"] == 0
+
+
 def test_getd_of_no_datarefs_repeats_the_clients_last_request(router_endpoint, hosted):
     """The plugin's GETD with a count of 0 repeats that client's previous GETD; before any, it
     has nothing to answer."""
@@ -357,10 +418,16 @@ def test_a_lockstep_bridge_moves_one_agent_step_per_turn_of_the_clients_loop(
     flights = []
     for name in ("lockstep-a", "lockstep-b"):
         with lockstep_xpc(router_endpoint, hosted, name, seed=11) as (server, client):
-            flight = [gym_step(client, (0.0625, -0.125, 0.0, 0.75)) for _ in range(15)]
+            flight = [gym_step(client, (0.0625, -0.125, 0.0, 0.75)) for _ in range(10)]
+            queried = server.counts["handled"] - server.counts["state_reads"]
+            flight += [gym_step(client, (0.0625, -0.125, 0.0, 0.75)) for _ in range(5)]
             clocks = [step[CLOCK][0] for step in flight]
             assert clocks == pytest.approx([0.1 * k for k in range(1, 16)], abs=1e-4)
             assert server.counts["steps"] == 15
+            # Once the bridge publishes to the adapter, a turn's 12 reads come from the state
+            # its step published: its 4 other datagrams (getCTRL, resume, CTRL, pause) answer
+            # without reading the aircraft.
+            assert server.counts["handled"] - server.counts["state_reads"] == queried + 4 * 5
             time.sleep(0.3)  # wall time moves nothing
             assert client.getd([CLOCK])[0][0] == pytest.approx(1.5, abs=1e-4)
             client.pause(0)  # free-running: one step per CTRL, taken at the next read
