@@ -121,6 +121,20 @@ DATAREFS: dict[str, Callable[[Telemetry], list[float]]] = {
     "sim/flightmodel/position/P": lambda t: [t["roll_rate_dps"]],
     "sim/flightmodel/position/Q": lambda t: [t["pitch_rate_dps"]],
     "sim/flightmodel/position/R": lambda t: [t["yaw_rate_dps"]],
+    "sim/flightmodel/position/Prad": lambda t: [math.radians(t["roll_rate_dps"])],
+    "sim/flightmodel/position/Qrad": lambda t: [math.radians(t["pitch_rate_dps"])],
+    "sim/flightmodel/position/Rrad": lambda t: [math.radians(t["yaw_rate_dps"])],
+    # The ground track and the flight path angle over the ground (deg).
+    "sim/flightmodel/position/hpath": lambda t: [
+        math.degrees(math.atan2(t["velocity_east_fps"], t["velocity_north_fps"])) % 360.0
+    ],
+    "sim/flightmodel/position/vpath": lambda t: [
+        math.degrees(
+            math.atan2(
+                -t["velocity_down_fps"], math.hypot(t["velocity_north_fps"], t["velocity_east_fps"])
+            )
+        )
+    ],
     # X-Plane's local frame: x east, y up, z south (m/s).
     "sim/flightmodel/position/local_vx": lambda t: [t["velocity_east_fps"] * M_PER_FT],
     "sim/flightmodel/position/local_vy": lambda t: [-t["velocity_down_fps"] * M_PER_FT],

@@ -6,6 +6,7 @@ as the research notes document them), not imported from any XPC client."""
 from __future__ import annotations
 
 import contextlib
+import math
 import socket
 import struct
 import time
@@ -122,6 +123,18 @@ def test_reads_positions_controls_and_datarefs(router_endpoint, hosted):
         assert pitch == pytest.approx(record["pitch_deg"], abs=5.0)
         assert roll == pytest.approx(record["roll_deg"], abs=5.0)
         assert gear == 1.0
+        rates = ["P", "Q", "R", "Prad", "Qrad", "Rrad", "hpath", "vpath"]
+        p, q, r, p_rad, q_rad, r_rad, hpath, vpath = client.getd(
+            [f"sim/flightmodel/position/{name}" for name in rates]
+        )
+        record = probe.telemetry()  # a real-time bridge at 2x: the reads are one tick apart
+        assert [p_rad[0], q_rad[0], r_rad[0]] == pytest.approx(
+            [math.radians(d[0]) for d in (p, q, r)], abs=1e-6
+        )
+        track = math.degrees(math.atan2(record["velocity_east_fps"], record["velocity_north_fps"]))
+        assert hpath[0] == pytest.approx(track % 360.0, abs=3.0)  # heading 164: southbound
+        climb = -record["velocity_down_fps"] / record["groundspeed_kts"] / 1.6878
+        assert vpath[0] == pytest.approx(math.degrees(math.atan(climb)), abs=1.0)
         names = [
             "sim/flightmodel/position/elevation",
             "sim/flightmodel/position/local_vz",
