@@ -87,7 +87,7 @@ from bridge.protocol import (
     encode,
     payload_bytes,
 )
-from sim.units import M_PER_FT, MPS_PER_KT
+from sim.units import M_PER_FT, MPS_PER_KT, lat_lon_at, north_east_m
 
 log = logging.getLogger(__name__)
 DEFAULT_PORT = 49009
@@ -166,6 +166,24 @@ DATAREFS: dict[str, Callable[[Telemetry], list[float]]] = {
     "sim/time/total_flight_time_sec": lambda t: [t["time_s"]],
     # No flight plan on the bus, so no GPS destination (the gym env reads this every step).
     "sim/cockpit2/radios/indicators/gps_dme_distance_nm": lambda t: [0.0],
+}
+# X-Plane's local frame (x east, y up, z south; metres) around its reference point, which
+# X-Plane keeps at the centre of the scenery it has loaded: here the centre of the 1 x 1 deg
+# tile aircraft 0 is first seen in, for the adapter's life (flat: sim.units.north_east_m).
+LOCAL_DATAREFS = tuple(
+    f"sim/flightmodel/position/{name}" for name in ("local_x", "local_y", "local_z")
+)
+REFERENCE_DATAREFS = ("sim/flightmodel/position/lat_ref", "sim/flightmodel/position/lon_ref")
+# Writes that place aircraft 0, as X-Plane moves it when they are written (one DREF datagram
+# is one placement): the pose field each sets, from its value.
+POSE_DATAREFS: dict[str, tuple[str, Callable[[float], float]]] = {
+    **{
+        f"sim/flightmodel/position/{prefix}psi": ("heading_deg", lambda v: v % 360.0)
+        for prefix in ("", "true_")
+    },
+    **{f"sim/flightmodel/position/{p}theta": ("pitch_deg", float) for p in ("", "true_")},
+    **{f"sim/flightmodel/position/{p}phi": ("roll_deg", float) for p in ("", "true_")},
+    "sim/flightmodel/position/local_y": ("altitude_ft", lambda metres: metres / M_PER_FT),
 }
 # What a crashed aircraft reads instead (a lockstep flight that ended in a failure), as X-Plane
 # shows a crash: on the ground, engine stopped, until the client places it again.
@@ -324,6 +342,7 @@ class XpcServer:
         self.controls = [list(NEUTRAL) for _ in range(self.count)]
         self.switches = [list(HOSTED_SWITCHES) for _ in range(self.count)]
         self.cockpit = {name: list(values) for name, values in COCKPIT_DATAREFS.items()}
+        self.reference: tuple[float, float] | None = None  # of the local frame: lat, lon
         self.paused = [False] * self.count
         self.lockstep = self.info.mode == "lockstep"
         self.flights = [LockstepFlight() for _ in range(self.count)]
@@ -669,9 +688,44 @@ class XpcServer:
             )
             if _given(value)
         }
-        if pose:  # on a lockstep bridge, how an XPC client resets a crashed aircraft
-            self._move(ac, "set", SetPoseRequest(**pose), SetPoseReply)
-            self.flights[ac] = LockstepFlight(due=self.flights[ac].due)
+        if pose:
+            self._place(ac, pose)
+
+    def _place(self, ac: int, pose: dict[str, float]) -> None:
+        """Set hosted aircraft ``ac``'s pose; on a lockstep bridge this is how an XPC client
+        resets a crashed aircraft (a new episode there)."""
+        self._move(ac, "set", SetPoseRequest(**pose), SetPoseReply)
+        self.flights[ac] = LockstepFlight(due=self.flights[ac].due)
+
+    def _local_reference(self, telemetry: Telemetry) -> tuple[float, float]:
+        if self.reference is None:
+            self.reference = tuple(
+                math.floor(telemetry[f]) + 0.5 for f in ("latitude_deg", "longitude_deg")
+            )
+        return self.reference
+
+    def _local_position(self, telemetry: Telemetry) -> list[float]:
+        """Aircraft 0's X-Plane local x, y, z (m)."""
+        north, east = north_east_m(
+            *self._local_reference(telemetry), telemetry["latitude_deg"], telemetry["longitude_deg"]
+        )
+        return [east, telemetry["altitude_ft"] * M_PER_FT, -north]
+
+    def _pose_from_drefs(self, writes: list[tuple[str, tuple[float, ...]]]) -> dict[str, float]:
+        """The pose a DREF's position and attitude writes give aircraft 0 (X-Plane's last
+        write of a dataref wins); ``{}`` if it writes none."""
+        pose = {
+            POSE_DATAREFS[n][0]: POSE_DATAREFS[n][1](v[0]) for n, v in writes if n in POSE_DATAREFS
+        }
+        horizontal = {n: v[0] for n, v in writes if n in (LOCAL_DATAREFS[0], LOCAL_DATAREFS[2])}
+        if horizontal:
+            telemetry = self._telemetry(0)
+            east, _, south = self._local_position(telemetry)
+            east = horizontal.get(LOCAL_DATAREFS[0], east)
+            south = horizontal.get(LOCAL_DATAREFS[2], south)
+            latitude, longitude = lat_lon_at(*self._local_reference(telemetry), -south, east)
+            pose |= {"latitude_deg": latitude, "longitude_deg": longitude}
+        return pose
 
     def _getp(self, data: bytes, source: tuple[str, int]) -> bytes:
         if len(data) != 6:
@@ -699,7 +753,12 @@ class XpcServer:
         for name, values in writes:  # all checked before any is written
             if name in SWITCH_DATAREFS:
                 _check_switches(_switch_write(name, values[0]))
+        pose = self._pose_from_drefs(writes)
+        if pose:  # first: a pose the bridge refuses leaves every other write undone too
+            self._place(0, pose)
         for name, values in writes:
+            if name in POSE_DATAREFS or name in LOCAL_DATAREFS:
+                continue
             if name in CONTROL_DATAREFS or name == THROTTLE_DATAREF:
                 controls = [SENTINEL] * 4
                 controls[CONTROL_DATAREFS.get(name, 3)] = values[0]
@@ -726,7 +785,10 @@ class XpcServer:
             if names is None:
                 raise Rejected("GETD repeat before any GETD from this client")
         self.last_getd[source] = names
-        telemetry = self._telemetry(0) if any(n in DATAREFS for n in names) else {}
+        reads_state = any(
+            n in DATAREFS or n in LOCAL_DATAREFS or n in REFERENCE_DATAREFS for n in names
+        )
+        telemetry = self._telemetry(0) if reads_state else {}
         rows = [self._dataref(name, telemetry) for name in names]
         reply = bytearray(struct.pack("<4sxB", b"RESP", len(rows)))
         for row in rows:
@@ -740,6 +802,10 @@ class XpcServer:
             return _engine(self.controls[0][3])
         if name in DATAREFS:
             return [float(v) for v in DATAREFS[name](telemetry)]
+        if name in LOCAL_DATAREFS:
+            return [self._local_position(telemetry)[LOCAL_DATAREFS.index(name)]]
+        if name in REFERENCE_DATAREFS:
+            return [self._local_reference(telemetry)[REFERENCE_DATAREFS.index(name)]]
         if name in CONTROL_DATAREFS:
             return [self.controls[0][CONTROL_DATAREFS[name]]]
         if name in SWITCH_DATAREFS:

@@ -18,3 +18,12 @@ def north_east_m(
     north = math.radians(lat_deg - lat0_deg) * EARTH_RADIUS_M
     east = math.radians(lon_deg - lon0_deg) * EARTH_RADIUS_M * math.cos(math.radians(lat0_deg))
     return north, east
+
+
+def lat_lon_at(
+    lat0_deg: float, lon0_deg: float, north_m: float, east_m: float
+) -> tuple[float, float]:
+    """The point at a local offset from an origin: the inverse of :func:`north_east_m`."""
+    lat = lat0_deg + math.degrees(north_m / EARTH_RADIUS_M)
+    lon = lon0_deg + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(lat0_deg))))
+    return lat, lon

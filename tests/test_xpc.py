@@ -69,10 +69,15 @@ class XpcClient:
         return tuple(values)  # lat, lon, alt m, pitch, roll, heading, gear
 
     def dref(self, name: str, values: list[float]) -> None:
-        encoded = name.encode()
-        body = struct.pack(f"<B{len(encoded)}sB{len(values)}f", len(encoded), encoded,
-                           len(values), *values)  # fmt: skip
-        self.send(b"DREF\0" + body)
+        self.drefs({name: values})
+
+    def drefs(self, writes: dict[str, list[float]]) -> None:
+        """One DREF datagram writing every dataref of ``writes``, in order."""
+        body = bytearray(b"DREF\0")
+        for name, values in writes.items():
+            body += struct.pack(f"<B{len(name)}s", len(name), name.encode())
+            body += struct.pack(f"<B{len(values)}f", len(values), *values)
+        self.send(bytes(body))
 
     def getd(self, names: list[str]) -> list[tuple[float, ...]]:
         data = bytearray(struct.pack("<4sxB", b"GETD", len(names)))
@@ -301,6 +306,40 @@ def test_what_a_client_writes_reads_back_at_once_on_a_real_time_bridge(router_en
         assert client.getd([throttle])[0][0] == 0.875
         assert wait_until(lambda: probe.telemetry(["throttle"])["throttle"] == 0.875)
         assert client.getd([throttle])[0][0] == 0.875  # then as the bridge flies it
+
+
+def test_position_and_attitude_datarefs_place_the_aircraft_as_x_plane_does(router_endpoint, hosted):
+    """A gym that resets by sendDREFs: one datagram of X-Plane's local position (x east, y up,
+    z south, around lat_ref / lon_ref) and attitude places the aircraft once, and they read
+    back as written; a pose the bridge refuses is refused with the datagram's other writes."""
+    position = "sim/flightmodel/position/"
+    with lockstep_xpc(router_endpoint, hosted, "dref-reset", seed=5) as (server, client):
+        gym_step(client, (0.0, 0.0, 0.0, 0.75))
+        references = client.getd([position + "lat_ref", position + "lon_ref"])
+        lat_ref, lon_ref = (row[0] for row in references)
+        assert (lat_ref, lon_ref) == (47.5, -122.5)  # the centre of the start's 1 deg tile
+        writes = {
+            position + "local_x": [-1500.0],
+            position + "local_y": [1900.0],
+            position + "local_z": [2500.0],
+            position + "psi": [200.0],
+            position + "theta": [2.5],
+            position + "phi": [-4.0],
+        }
+        client.drefs(writes)
+        read = client.getd(list(writes))
+        assert [row[0] for row in read] == pytest.approx(
+            [-1500.0, 1900.0, 2500.0, 200.0, 2.5, -4.0], abs=0.01
+        )
+        lat, _, alt_m, *_ = client.getp()
+        assert lat == pytest.approx(lat_ref - math.degrees(2500.0 / 6_371_008.8), abs=1e-5)
+        assert alt_m == pytest.approx(1900.0, abs=0.01)
+        assert server.counts["steps"] == 1  # placing is not a step
+        client.drefs({position + "phi": [500.0], "sim/joystick/yoke_roll_ratio": [0.5]})
+        assert wait_until(lambda: server.counts["rejected"] == 1)  # roll past 180 deg
+        assert client.getd([position + "phi"])[0][0] == pytest.approx(-4.0, abs=0.01)
+        assert client.getc()[1] == 0.0  # the refused datagram's yoke write: not done
+        assert server.counts["malformed"] == 0
 
 
 def test_switches_and_cockpit_datarefs_read_back_what_was_written(router_endpoint, hosted):
