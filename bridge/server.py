@@ -597,8 +597,12 @@ class Bridge:
                     if self._paused[i]:
                         continue
                     if self._needs_reset[i]:
-                        first = self._episodes[i] == 0 and self.seed is not None
-                        self._reset_one(i, self.seed + i if first else None, None)
+                        # Only the first episode starts by itself: one that ended holds the
+                        # aircraft where it ended (crashed, as X-Plane shows a crash) until a
+                        # reset query starts the next.
+                        if self._episodes[i] == 0:
+                            seed = None if self.seed is None else self.seed + i
+                            self._reset_one(i, seed, None)
                     else:
                         self._step_one(i, self._controls[i])
                 self._send_outbox()

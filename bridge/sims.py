@@ -7,6 +7,7 @@ sim's own choice of configuration (for the C172, a task preset).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -40,6 +41,16 @@ class SimSpec:
     target_fields: tuple[str, ...] = ()
     # A multi-agent sim names its agents; its instances step with ``step_agents``.
     agents: Callable[[Any], list[str]] | None = None
+    # ``make`` with the episode's time limit set (seconds), for a sim that has one.
+    make_timed: Callable[[str, float], Any] | None = None
+
+    def with_episode_s(self, seconds: float) -> SimSpec:
+        """This sim with every episode's time limit at ``seconds``; ValueError if it has none
+        to set (the limit's own range is checked when an env is made)."""
+        if self.make_timed is None:
+            raise ValueError(f"sim {self.name!r} has no episode time limit to set")
+        make_timed = self.make_timed
+        return dataclasses.replace(self, make=lambda variant: make_timed(variant, seconds))
 
     def set_pose(self, env: gym.Env, pose: dict[str, float]) -> None:
         if not self.pose_fields:
@@ -59,6 +70,10 @@ class SimSpec:
 
 def _c172(variant: str) -> gym.Env:
     return C172Env(variant)
+
+
+def _c172_timed(variant: str, episode_s: float) -> gym.Env:
+    return C172Env(variant, episode_s=episode_s)
 
 
 def _validate_c172_action(env: gym.Env, action: list[float]) -> None:
@@ -110,6 +125,7 @@ SIMS: dict[str, SimSpec] = {
         neutral_action=(0.0, 0.0, 0.0, 0.0),
         pose_fields=POSE_FIELDS,
         target_fields=("heading_deg", "altitude_ft"),
+        make_timed=_c172_timed,
     ),
     "swarm": SimSpec(
         name="swarm",

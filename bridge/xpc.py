@@ -148,6 +148,7 @@ DATAREFS: dict[str, Callable[[Telemetry], list[float]]] = {
     "sim/flightmodel/position/beta": lambda t: [t["beta_deg"]],
     "sim/flightmodel/misc/h_ind": lambda t: [t["altitude_ft"]],
     "sim/flightmodel/forces/g_nrml": lambda t: [t["load_factor"]],
+    "sim/flightmodel2/misc/gforce_normal": lambda t: [t["load_factor"]],
     "sim/cockpit2/gauges/indicators/airspeed_kts_pilot": lambda t: [t["airspeed_kcas"]],
     "sim/cockpit2/gauges/indicators/altitude_ft_pilot": lambda t: [t["altitude_ft"]],
     "sim/cockpit2/gauges/indicators/vvi_fpm_pilot": lambda t: [t["vertical_speed_fpm"]],
@@ -166,6 +167,9 @@ DATAREFS: dict[str, Callable[[Telemetry], list[float]]] = {
     "sim/time/total_flight_time_sec": lambda t: [t["time_s"]],
     # No flight plan on the bus, so no GPS destination (the gym env reads this every step).
     "sim/cockpit2/radios/indicators/gps_dme_distance_nm": lambda t: [0.0],
+    "sim/cockpit/radios/gps_dme_dist_m": lambda t: [0.0],  # nautical miles, despite its name
+    "sim/cockpit2/radios/indicators/gps_bearing_deg_mag": lambda t: [0.0],
+    "sim/cockpit2/controls/wingsweep_ratio": lambda t: [0.0],  # a C172's wing does not sweep
 }
 # X-Plane's local frame (x east, y up, z south; metres) around its reference point, which
 # X-Plane keeps at the centre of the scenery it has loaded: here the centre of the 1 x 1 deg
@@ -200,6 +204,7 @@ CRASHED_DATAREFS: dict[str, list[float]] = {
 SWITCH_DATAREFS = {
     "sim/cockpit/switches/gear_handle_status": 0,
     "sim/flightmodel/controls/flaprqst": 1,
+    "sim/cockpit2/controls/flap_ratio": 1,
     "sim/flightmodel/controls/sbrkrqst": 2,
 }
 HOSTED_SWITCHES = (1.0, 0.0, 0.0)  # gear down (fixed), flaps and speedbrake retracted
@@ -209,6 +214,8 @@ HOSTED_SWITCHES = (1.0, 0.0, 0.0)  # gear down (fixed), flaps and speedbrake ret
 COCKPIT_DATAREFS: dict[str, tuple[float, ...]] = {
     "sim/cockpit/autopilot/altitude": (0.0,),
     "sim/cockpit2/switches/panel_brightness_ratio": (1.0,) * 4,
+    "sim/flightmodel/controls/parkbrake": (0.0,),
+    "sim/test/test_float": (0.0,),  # X-Plane's own test dataref (a gym reads it to connect)
 }
 # The held controls (XPC order and units), readable and writable.
 CONTROL_DATAREFS = {
@@ -282,10 +289,14 @@ class _Clients(OrderedDict):
             self.popitem(last=False)
 
 
+TIME_LIMIT = "time_limit"  # the episode_end reason of a truncation (sim.c172), not a crash
+
+
 @dataclass
-class LockstepFlight:
-    """A hosted aircraft's state on a lockstep bridge, where the client's loop makes time:
-    ``due`` is set by controls and resumes, and the next read or pause takes the step."""
+class Flight:
+    """A hosted aircraft's episode as the adapter sees it. On a lockstep bridge, where the
+    client's loop makes time, ``due`` is set by controls and resumes, and the next read or
+    pause takes the step; on a real-time bridge the bridge's events end and start it."""
 
     due: bool = False
     ended: str = ""  # why the episode ended ("" while it flies): the aircraft holds still
@@ -345,7 +356,7 @@ class XpcServer:
         self.reference: tuple[float, float] | None = None  # of the local frame: lat, lon
         self.paused = [False] * self.count
         self.lockstep = self.info.mode == "lockstep"
-        self.flights = [LockstepFlight() for _ in range(self.count)]
+        self.flights = [Flight() for _ in range(self.count)]
         self.seed = seed
         self.resets = [0] * self.count  # the episodes this adapter started, per aircraft
         # Each aircraft's telemetry as of its latest move (see _telemetry): None until known.
@@ -399,10 +410,15 @@ class XpcServer:
         except ProtocolError:
             self.counts["bad_events"] += 1
             return
-        if self.lockstep:
-            return  # the client's own pauses make its time, not the bridge's
-        if event.kind in ("pause", "resume") and event.instance < self.count:
+        if self.lockstep or event.instance >= self.count:
+            return  # lockstep: the client's own loop makes its time and ends its episodes
+        if event.kind in ("pause", "resume"):
             self.paused[event.instance] = event.kind == "pause"
+        elif event.kind == "episode_end":  # the real-time bridge holds the aircraft there
+            ended = event.detail or "ended"
+            self.flights[event.instance] = Flight(ended=ended, crashed=ended != TIME_LIMIT)
+        elif event.kind == "episode_start":
+            self.flights[event.instance] = Flight()
 
     def _on_states(self, sample: zenoh.Sample) -> None:
         try:
@@ -515,22 +531,25 @@ class XpcServer:
     def _move(self, ac: int, verb: str, request: Message, reply_type: type[Message]) -> Any:
         """A query that moves aircraft ``ac`` (a step or a POSI), keeping what reads answer
         after it up to date (see :meth:`_telemetry`)."""
-        if not self.lockstep:
-            reply = self._query(ac, verb, request, reply_type)
-            posed = reply.values[0]
-            with self._latest_changed:
-                if self.latest[ac] != posed:  # its state has not come yet: await it
-                    self.latest[ac], self._posed[ac] = None, posed
-            return reply
         try:
-            reply, telemetry = self._query_then_get(ac, verb, request, reply_type)
+            return self._move_once(ac, verb, request, reply_type)
         except BridgeError as exc:
             if exc.code != "not_reset":
                 raise
-            self._start_episode(ac)
+        self._start_episode(ac)  # none under way: never started, or ended (a crash)
+        return self._move_once(ac, verb, request, reply_type)
+
+    def _move_once(self, ac: int, verb: str, request: Message, reply_type: type[Message]) -> Any:
+        if self.lockstep:
             reply, telemetry = self._query_then_get(ac, verb, request, reply_type)
+            with self._latest_changed:
+                self.latest[ac] = telemetry
+            return reply
+        reply = self._query(ac, verb, request, reply_type)
+        posed = reply.values[0]
         with self._latest_changed:
-            self.latest[ac] = telemetry
+            if self.latest[ac] != posed:  # its state has not come yet: await it
+                self.latest[ac], self._posed[ac] = None, posed
         return reply
 
     def _query_then_get(
@@ -545,13 +564,13 @@ class XpcServer:
         return reply, got.values[0]
 
     def _start_episode(self, ac: int) -> None:
-        """Reset lockstep aircraft ``ac``, which has no episode under way (never reset, or
-        ended). The first episode this adapter starts on ``ac`` is seeded ``seed + ac``; later
-        ones continue its generator, so a seed fixes them all."""
+        """Reset aircraft ``ac``, which has no episode under way (lockstep: never reset; either
+        bridge: ended, and held there). The first episode this adapter starts on ``ac`` is
+        seeded ``seed + ac``; later ones continue its generator, so a seed fixes them all."""
         seed = None if self.seed is None or self.resets[ac] else self.seed + ac
         self._query(ac, "reset", ResetRequest(seeds=[seed]), ResetReply)
         self.resets[ac] += 1
-        self.flights[ac] = LockstepFlight(due=self.flights[ac].due)
+        self.flights[ac] = Flight(due=self.flights[ac].due)
 
     def _set_paused(self, ac: int, paused: bool) -> None:
         """SIMU or the pause dataref on hosted aircraft ``ac``. A real-time bridge pauses it; on
@@ -695,7 +714,7 @@ class XpcServer:
         """Set hosted aircraft ``ac``'s pose; on a lockstep bridge this is how an XPC client
         resets a crashed aircraft (a new episode there)."""
         self._move(ac, "set", SetPoseRequest(**pose), SetPoseReply)
-        self.flights[ac] = LockstepFlight(due=self.flights[ac].due)
+        self.flights[ac] = Flight(due=self.flights[ac].due)
 
     def _local_reference(self, telemetry: Telemetry) -> tuple[float, float]:
         if self.reference is None:

@@ -482,6 +482,7 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
             state,
             random_seed=int(self.np_random.integers(0, 2**31 - 1)),
             turbulence=weather.turbulence,
+            sea_level_altitude=True,  # reads back as placed, as X-Plane's POSI does
         )
 
     def telemetry(self) -> dict[str, float | bool]:

@@ -200,14 +200,27 @@ class FlightDynamics:
         self.fdm[_BALLAST_WEIGHT] = ballast_lbs
         self.fdm[_BALLAST_X] = self._ballast_x_in if ballast_x_in is None else ballast_x_in
 
-    def reset(self, state: InitialState, *, random_seed: int, turbulence: str = "none") -> None:
-        """Put the aircraft at ``state`` with engines running and the given weather."""
+    def reset(
+        self,
+        state: InitialState,
+        *,
+        random_seed: int,
+        turbulence: str = "none",
+        sea_level_altitude: bool = False,
+    ) -> None:
+        """Put the aircraft at ``state`` with engines running and the given weather.
+
+        ``state.altitude_ft`` is the WGS84 height of the ECEF position the file holds, which
+        JSBSim reports as a sea-level altitude (``position/h-sl-ft``) 5 ppm higher (at 37 deg:
+        2500 m reads 2500.013 m). With ``sea_level_altitude`` it is that reported altitude,
+        exactly: what a placement (:meth:`sim.c172.C172Env.set_pose`) reads back. Episode
+        starts keep the file's height, the bits every training run was made with.
+        """
         with open(self._ic_path, "w") as f:
             f.write(state.to_ic_xml())
         self.fdm.load_ic(self._ic_path, False)
-        # JSBSim's sea-level altitude (position/h-sl-ft, what the env reports) is not the
-        # WGS84 height the ECEF position holds (5 ppm apart at 37 deg): set it as given.
-        self.fdm["ic/h-sl-ft"] = state.altitude_ft
+        if sea_level_altitude:  # after the file: it converts through the position just set
+            self.fdm["ic/h-sl-ft"] = state.altitude_ft
         # Wind belongs to the initial conditions: a trim re-runs them and would drop it otherwise.
         # These setters keep the ground velocity; JSBSim's direction is where the wind blows to.
         self.fdm["ic/vw-mag-fps"] = state.wind_speed_kts * FPS_PER_KT

@@ -16,6 +16,9 @@ from bridge.sims import SIMS, parse_sim
 from skybridge.console import error, failed
 
 WATCH_S = 1.0  # how often the command asks the bridge whether it still serves
+# A real-time bridge's episodes have no time limit unless --episode-s gives one: X-Plane has
+# none. This is the longest a task takes (sim.tasks), a day.
+REALTIME_EPISODE_S = 86_400.0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -49,6 +52,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--seed", type=int, default=None, help="real time: seed of the first resets"
     )
+    parser.add_argument(
+        "--episode-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="every episode's time limit, simulated seconds (c172; default: the variant's in "
+        "lockstep, none (a day) in real time, where an ended episode holds the aircraft until a "
+        "reset)",
+    )
     add_bus_arguments(parser)
     parser.set_defaults(handler=run_bridge)
 
@@ -58,6 +70,10 @@ def run_bridge(args: argparse.Namespace) -> int:
     name = args.name or f"{socket.gethostname()}-{os.getpid()}"
     try:
         spec, variant = parse_sim(args.sim)
+        if args.episode_s is not None:
+            spec = spec.with_episode_s(args.episode_s)
+        elif args.realtime is not None and spec.make_timed is not None:
+            spec = spec.with_episode_s(REALTIME_EPISODE_S)
         check_name("bridge name", name)
         session = open_bus_session(args)
     except ValueError as exc:

@@ -30,6 +30,7 @@ from bridge.protocol import (
 from bridge.server import Bridge
 from bridge.session import open_session
 from bridge.sims import SIMS
+from skybridge.cli import main
 from tests.bus import subscribe_states, wait_until
 
 SHORT_EPISODES_S = 3.0
@@ -328,3 +329,11 @@ def test_a_query_publishes_every_instance_it_moved_in_states_messages_of_at_most
         bridge.close()
         bridge_session.close()
         session.close()
+
+
+def test_bridge_episode_s_is_refused_clearly_where_it_cannot_apply(router_endpoint, capsys):
+    bridge = ["bridge", "--connect", router_endpoint]
+    assert main([*bridge, "--sim", "swarm:exp9", "--episode-s", "60"]) == 2
+    assert "no episode time limit to set" in capsys.readouterr().err
+    assert main([*bridge, "--episode-s", "-5"]) == 2  # the C172's range: 0.1 s to a day
+    assert "episode_s" in capsys.readouterr().err

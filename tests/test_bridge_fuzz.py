@@ -44,7 +44,7 @@ from bridge.protocol import (
 from bridge.server import Bridge
 from bridge.session import open_session
 from bridge.sims import SIMS
-from bridge.xpc import XpcServer
+from bridge.xpc import MAX_AIRCRAFT, XpcServer
 from tests.bus import serving_mavlink, serving_xpc, wait_until
 
 SEED = 20261214
@@ -409,8 +409,8 @@ def xpc_datagrams(seed: int, count: int) -> Iterator[tuple[bytes, str]]:
             else:
                 datagram = struct.pack("<4sxH", b"CONN", 0)
             counter = "malformed"
-        else:  # well-formed, for an aircraft the bridge does not host
-            ac = int(rng.integers(COUNT, 256))
+        else:  # well-formed, for an aircraft number past the plugin's slots (0-19)
+            ac = int(rng.integers(MAX_AIRCRAFT, 256))
             datagram = struct.pack("<4sxB", (b"GETC", b"GETP")[rng.integers(2)], ac)
             counter = "rejected"
         made += 1

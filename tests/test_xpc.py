@@ -147,7 +147,7 @@ def test_reads_positions_controls_and_datarefs(router_endpoint, hosted):
             "sim/flightmodel/engine/ENGN_running",
             "sim/flightmodel2/gear/on_ground",
             "sim/cockpit2/radios/indicators/gps_dme_distance_nm",  # no flight plan: 0
-            "sim/test/test_float",  # unknown
+            "sim/not/a/dataref",  # unknown
         ]
         elevation, local_vz, p, running, on_ground, dme, test = client.getd(names)
         record = probe.telemetry()
@@ -520,6 +520,33 @@ def test_a_lockstep_crash_holds_until_a_posi_places_the_aircraft(router_endpoint
         assert placed["posi"][2] == pytest.approx(2000.0, abs=5.0)
         assert placed[CLOCK][0] == pytest.approx(0.1, abs=1e-4)  # a new flight's first step
         assert server.counts["steps"] == steps + 1
+        assert server.counts["malformed"] == server.counts["rejected"] == 0
+
+
+def test_a_real_time_crash_holds_still_until_a_posi_starts_a_new_flight(router_endpoint, hosted):
+    """A real-time bridge no longer starts a new episode by itself after a failure: the
+    aircraft holds where it crashed, reads as crashed, and a POSI places it and flies on."""
+    hosted("rt-crash", 1, speed=4.0, variant="hold-trimmed", episode_s=900.0)
+    with contextlib.ExitStack() as stack:
+        session = open_session(connect=[router_endpoint])
+        stack.callback(session.close)
+        server, _ = stack.enter_context(serving_xpc(session, "rt-crash"))
+        client = XpcClient(server.address[1])
+        stack.callback(client.close)
+        crashed = "sim/flightmodel2/misc/has_crashed"
+        assert wait_until(lambda: client.getd([CLOCK])[0][0] > 0.5)
+        assert client.getd([crashed]) == [(0.0,)]
+        client.ctrl(-1.0, 0.0, 0.0, 1.0)  # full nose-down, full throttle
+        assert wait_until(lambda: client.getd([crashed]) == [(1.0,)], timeout=30)
+        held = client.getd([CLOCK, "sim/flightmodel/engine/ENGN_running"])
+        assert held[1][0] == 0.0
+        time.sleep(0.5)  # 2 s of simulated time at 4x: nothing moves, nothing restarts
+        assert client.getd([CLOCK]) == held[:1]
+        client.ctrl(0.0, 0.0, 0.0, 0.75)
+        client.posi(47.45, -122.31, 1800.0, 0.0, 0.0, 164.0)
+        assert client.getd([crashed]) == [(0.0,)]
+        assert wait_until(lambda: client.getd([CLOCK])[0][0] > 0.5)  # a new episode's clock
+        assert client.getp()[2] == pytest.approx(1800.0, abs=100.0)
         assert server.counts["malformed"] == server.counts["rejected"] == 0
 
 
