@@ -167,11 +167,17 @@ class GetReply(Message):
     values: list[Telemetry]
 
 
+GroundVelocity = Annotated[float, Meta(ge=-600.0, le=600.0)]  # ft/s, about 355 kt
+BodyRate = Annotated[float, Meta(ge=-720.0, le=720.0)]  # deg/s, two turns a second
+
+
 class SetPoseRequest(Message):
     """Place the aircraft, as XPC's POSI: the given fields change, the others keep their value.
 
-    The flight re-initialises at the new pose with its current airspeed and weather; the
-    episode, its step count and its target carry on.
+    The flight re-initialises at the new pose with its weather, flying level at its current
+    airspeed without rotation, unless velocity or rate fields are given (as X-Plane's velocity
+    and rate datarefs): then with the current velocity (rates) but for those. The airspeed and
+    a velocity exclude each other. The episode, its step count and its target carry on.
     """
 
     latitude_deg: Annotated[float, Meta(ge=-89.0, le=89.0)] | None = None
@@ -181,6 +187,12 @@ class SetPoseRequest(Message):
     pitch_deg: Annotated[float, Meta(ge=-90.0, le=90.0)] | None = None
     roll_deg: Annotated[float, Meta(ge=-180.0, le=180.0)] | None = None
     airspeed_kcas: Annotated[float, Meta(ge=0.0, le=300.0)] | None = None
+    velocity_north_fps: GroundVelocity | None = None
+    velocity_east_fps: GroundVelocity | None = None
+    velocity_down_fps: GroundVelocity | None = None
+    roll_rate_dps: BodyRate | None = None
+    pitch_rate_dps: BodyRate | None = None
+    yaw_rate_dps: BodyRate | None = None
     instances: list[Index] | None = None
 
 

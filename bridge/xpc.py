@@ -188,6 +188,15 @@ POSE_DATAREFS: dict[str, tuple[str, Callable[[float], float]]] = {
     **{f"sim/flightmodel/position/{p}theta": ("pitch_deg", float) for p in ("", "true_")},
     **{f"sim/flightmodel/position/{p}phi": ("roll_deg", float) for p in ("", "true_")},
     "sim/flightmodel/position/local_y": ("altitude_ft", lambda metres: metres / M_PER_FT),
+    # The velocity in the local frame (m/s: x east, y up, z south) and the body rates.
+    "sim/flightmodel/position/local_vx": ("velocity_east_fps", lambda v: v / M_PER_FT),
+    "sim/flightmodel/position/local_vy": ("velocity_down_fps", lambda v: -v / M_PER_FT),
+    "sim/flightmodel/position/local_vz": ("velocity_north_fps", lambda v: -v / M_PER_FT),
+    **{
+        f"sim/flightmodel/position/{axis}{unit}": (f"{rate}_rate_dps", to_deg_s)
+        for axis, rate in (("P", "roll"), ("Q", "pitch"), ("R", "yaw"))
+        for unit, to_deg_s in (("", float), ("rad", math.degrees))
+    },
 }
 # What a crashed aircraft reads instead (a lockstep flight that ended in a failure), as X-Plane
 # shows a crash: on the ground, engine stopped, until the client places it again.
@@ -203,6 +212,7 @@ CRASHED_DATAREFS: dict[str, list[float]] = {
 # carries four controls (fixed gear, no flaps or speedbrake on its C172).
 SWITCH_DATAREFS = {
     "sim/cockpit/switches/gear_handle_status": 0,
+    "sim/cockpit2/controls/gear_handle_down": 0,
     "sim/flightmodel/controls/flaprqst": 1,
     "sim/cockpit2/controls/flap_ratio": 1,
     "sim/flightmodel/controls/sbrkrqst": 2,
@@ -217,7 +227,7 @@ COCKPIT_DATAREFS: dict[str, tuple[float, ...]] = {
     "sim/flightmodel/controls/parkbrake": (0.0,),
     "sim/test/test_float": (0.0,),  # X-Plane's own test dataref (a gym reads it to connect)
 }
-# The held controls (XPC order and units), readable and writable.
+# The controls (XPC order and units): a write holds them, a read shows them flying.
 CONTROL_DATAREFS = {
     "sim/joystick/yoke_pitch_ratio": 0,
     "sim/joystick/yoke_roll_ratio": 1,
@@ -362,8 +372,9 @@ class XpcServer:
         # Each aircraft's telemetry as of its latest move (see _telemetry): None until known.
         self.latest: list[Telemetry | None] = [None] * self.count
         self._posed: list[Telemetry | None] = [None] * self.count  # real time: awaited POSI
-        # Real time: controls put since the latest state came (the bridge flies them from its
-        # next tick; until then X-Plane would already show them, so the reads do).
+        # Controls this adapter held since the latest state that flew them (real time: the
+        # bridge flies them from its next tick; lockstep: the next step). Until then X-Plane
+        # would already show them, so the reads do; after it, the reads show what flies.
         self._commanded = [False] * self.count
         self._latest_changed = threading.Condition()
         self.reply_ports: dict[tuple[str, int], int] = _Clients()
@@ -544,6 +555,8 @@ class XpcServer:
             reply, telemetry = self._query_then_get(ac, verb, request, reply_type)
             with self._latest_changed:
                 self.latest[ac] = telemetry
+                if verb == "step":
+                    self._commanded[ac] = False
             return reply
         reply = self._query(ac, verb, request, reply_type)
         posed = reply.values[0]
@@ -592,17 +605,30 @@ class XpcServer:
 
     def _put_controls(self, ac: int, values: list[float]) -> None:
         """Hold ``values`` (XPC pitch, roll, yaw, throttle; -998 keeps) on aircraft ``ac``:
-        put on a real-time bridge; on a lockstep one, flown by the step they make due."""
+        put on a real-time bridge; on a lockstep one (the adapter its only pilot), flown by the
+        step they make due."""
         slot = self._empty_slot(ac)
         if slot is not None:
             _keep_given(slot.controls, values)
             return
+        if not self.lockstep and not self._commanded[ac]:
+            # -998 keeps what flies now, which another pilot on the bus may have set.
+            self.controls[ac] = self._flown_controls(ac)
         _keep_given(self.controls[ac], values)
+        self._commanded[ac] = True
         if self.lockstep:
             self.flights[ac].due = self.flights[ac].due or not self.paused[ac]
         else:
             self._ctrl[ac].put(encode(Control(action=self._action(ac))))
-            self._commanded[ac] = True
+
+    def _flown_controls(self, ac: int) -> list[float]:
+        """Hosted aircraft ``ac``'s controls (XPC pitch, roll, yaw, throttle) as its state shows
+        them flying, whoever sent them, or this adapter's own until a state has flown them."""
+        if self._commanded[ac]:
+            return self.controls[ac]
+        t = self._telemetry(ac)
+        pitch, yaw = -t["elevator_cmd_norm"], -t["rudder_cmd_norm"]
+        return [pitch, t["aileron_cmd_norm"], yaw, t["throttle"]]
 
     # -- lockstep: the client's loop makes time ---------------------------------------------
 
@@ -675,7 +701,7 @@ class XpcServer:
             raise Malformed("GETC is 6 bytes")
         ac = data[5]
         slot = self._empty_slot(ac)
-        controls = self.controls[ac] if slot is None else slot.controls
+        controls = self._flown_controls(ac) if slot is None else slot.controls
         gear, flaps, speedbrake = self._switches(ac)
         return _CTRL.pack(b"CTRL", *controls, int(gear), flaps, ac, speedbrake)
 
@@ -819,14 +845,14 @@ class XpcServer:
             return CRASHED_DATAREFS[name]
         if name == THROTTLE_DATAREF and self._commanded[0]:
             return _engine(self.controls[0][3])
+        if name in CONTROL_DATAREFS:
+            return [self._flown_controls(0)[CONTROL_DATAREFS[name]]]
         if name in DATAREFS:
             return [float(v) for v in DATAREFS[name](telemetry)]
         if name in LOCAL_DATAREFS:
             return [self._local_position(telemetry)[LOCAL_DATAREFS.index(name)]]
         if name in REFERENCE_DATAREFS:
             return [self._local_reference(telemetry)[REFERENCE_DATAREFS.index(name)]]
-        if name in CONTROL_DATAREFS:
-            return [self.controls[0][CONTROL_DATAREFS[name]]]
         if name in SWITCH_DATAREFS:
             return [self.switches[0][SWITCH_DATAREFS[name]]]
         if name in COCKPIT_DATAREFS:

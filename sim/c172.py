@@ -83,6 +83,9 @@ OBSERVATION_FIELDS: tuple[str, ...] = (
 OBSERVATION_INDEX: dict[str, int] = {name: i for i, name in enumerate(OBSERVATION_FIELDS)}
 ACTION_FIELDS: tuple[str, ...] = ("aileron", "elevator", "rudder", "throttle")
 AIRCRAFT: tuple[str, ...] = ("c172p", "c172x")
+# A pose's velocity (ground-relative, ft/s) and rotation (body rates, deg/s): telemetry's names.
+VELOCITY_FIELDS = ("velocity_north_fps", "velocity_east_fps", "velocity_down_fps")
+BODY_RATE_FIELDS = ("roll_rate_dps", "pitch_rate_dps", "yaw_rate_dps")
 POSE_FIELDS: tuple[str, ...] = (
     "latitude_deg",
     "longitude_deg",
@@ -91,6 +94,8 @@ POSE_FIELDS: tuple[str, ...] = (
     "pitch_deg",
     "roll_deg",
     "airspeed_kcas",
+    *VELOCITY_FIELDS,
+    *BODY_RATE_FIELDS,
 )
 
 # JSBSim properties behind the controls (in ACTION_FIELDS order) and the observation.
@@ -142,6 +147,7 @@ TELEMETRY_PROPERTIES: tuple[str, ...] = (
     "fcs/throttle-pos-norm",
     "propulsion/engine/engine-rpm",
     "gear/wow",
+    *CONTROL_PROPERTIES[:3],  # the commands flying the aircraft, whoever gave them
 )
 
 # The sensor model of ``Sensors(noise=1)``: one standard deviation per observation column
@@ -210,6 +216,11 @@ def observation_from_telemetry(record: Mapping[str, Any]) -> np.ndarray:
         ],
         dtype=np.float32,
     )
+
+
+def _vector(record: Mapping[str, Any], fields: tuple[str, str, str]) -> tuple[float, float, float]:
+    x, y, z = (float(record[name]) for name in fields)
+    return x, y, z
 
 
 def randomized(task: C172Task, rng: np.random.Generator) -> C172Task:
@@ -452,9 +463,13 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
         """Place the aircraft, as X-Plane Connect's POSI: the given fields change, others stay.
 
         Fields: ``latitude_deg``, ``longitude_deg``, ``altitude_ft``, ``heading_deg``,
-        ``pitch_deg``, ``roll_deg``, ``airspeed_kcas``. The flight re-initialises at the new
-        pose (level air-relative flight path, the episode's weather); the episode, its step
-        count and its target carry on. Bad fields or values raise ``ValueError`` untouched.
+        ``pitch_deg``, ``roll_deg``, ``airspeed_kcas``, and the velocity and rotation
+        (:data:`VELOCITY_FIELDS`, :data:`BODY_RATE_FIELDS`, as X-Plane's velocity and rate
+        datarefs). The flight re-initialises at the new pose with the episode's weather: flying
+        level at its airspeed without rotation, unless a velocity or rate field is given, and
+        then with the current velocity (rates) but for the fields given. The airspeed and a
+        velocity exclude each other. The episode, its step count and its target carry on. Bad
+        fields or values raise ``ValueError`` untouched.
         """
         unknown = set(pose) - set(POSE_FIELDS)
         if unknown:
@@ -462,6 +477,9 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
         for name, value in pose.items():
             if not is_finite_number(value):
                 raise ValueError(f"pose field {name} must be a finite number, got {value!r}")
+        velocity_given = not set(pose).isdisjoint(VELOCITY_FIELDS)
+        if velocity_given and "airspeed_kcas" in pose:
+            raise ValueError("give airspeed_kcas or the velocity fields, not both")
         now = self.telemetry()
         current = {
             "latitude_deg": now["latitude_deg"],
@@ -472,11 +490,16 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
             "roll_deg": now["roll_deg"],
             "airspeed_kcas": now["airspeed_kcas"],
         }
+        given = {k: float(v) for k, v in pose.items()}
+        moving = {**now, **given}
+        rates_given = not set(pose).isdisjoint(BODY_RATE_FIELDS)
         weather = self._episode.weather
         state = InitialState(
-            **{**current, **{k: float(v) for k, v in pose.items()}},
+            **{k: given.get(k, v) for k, v in current.items()},
             wind_speed_kts=weather.wind_speed_kts,
             wind_from_deg=weather.wind_from_deg,
+            ground_velocity_fps=_vector(moving, VELOCITY_FIELDS) if velocity_given else None,
+            body_rates_dps=_vector(moving, BODY_RATE_FIELDS) if rates_given else None,
         )
         self.sim.reset(
             state,
@@ -521,6 +544,9 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
             throttle,
             rpm,
             wow,
+            aileron_cmd,
+            elevator_cmd,
+            rudder_cmd,
         ) = [get() for get in self._telemetry_getters]
         return {
             "time_s": time_s,
@@ -548,6 +574,10 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
             "elevator_deg": elevator,
             "rudder_deg": rudder,
             "throttle": throttle,
+            # JSBSim's command signs: elevator + pushes (nose down), rudder + yaws left.
+            "aileron_cmd_norm": aileron_cmd,
+            "elevator_cmd_norm": elevator_cmd,
+            "rudder_cmd_norm": rudder_cmd,
             "engine_rpm": rpm,
             "on_ground": wow > 0.0,
             "target_heading_deg": self._target.heading_deg,

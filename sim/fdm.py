@@ -75,7 +75,13 @@ def isa_density_ratio(altitude_ft: float) -> float:
 
 @dataclass(frozen=True)
 class InitialState:
-    """A fully specified start: position, attitude, air-relative speed and the wind."""
+    """A fully specified start: position, attitude, velocity, rotation and the wind.
+
+    Without ``ground_velocity_fps`` the air-relative velocity is ``airspeed_kcas`` horizontal
+    along the heading (a level flight path); without ``body_rates_dps`` the aircraft starts
+    without rotation. Either, given, is the start's own (ground velocity north, east, down in
+    ft/s; body rates p, q, r in deg/s), as X-Plane takes its velocity and rate datarefs.
+    """
 
     latitude_deg: float
     longitude_deg: float
@@ -86,19 +92,21 @@ class InitialState:
     airspeed_kcas: float
     wind_speed_kts: float = 0.0
     wind_from_deg: float = 0.0
+    ground_velocity_fps: tuple[float, float, float] | None = None
+    body_rates_dps: tuple[float, float, float] | None = None
 
     def to_ic_xml(self) -> str:
-        """A JSBSim version-2 initialisation file for this state.
-
-        The air-relative velocity is horizontal along the heading (a level flight path); the
-        file holds the ground velocity, that plus the wind.
-        """
+        """A JSBSim version-2 initialisation file for this state (it holds the ground velocity:
+        the air-relative one plus the wind)."""
         x, y, z = geodetic_to_ecef_ft(self.latitude_deg, self.longitude_deg, self.altitude_ft)
-        tas_fps = self.airspeed_kcas * FPS_PER_KT / math.sqrt(isa_density_ratio(self.altitude_ft))
-        psi = math.radians(self.heading_deg)
-        wind_north, wind_east = self.wind_north_east_fps()
-        v_north = tas_fps * math.cos(psi) + wind_north
-        v_east = tas_fps * math.sin(psi) + wind_east
+        v_north, v_east, v_down = self.ground_velocity_fps or self._level_ground_velocity_fps()
+        rates = ""
+        if self.body_rates_dps is not None:
+            p, q, r = self.body_rates_dps
+            rates = f"""
+  <attitude_rate unit="DEG/SEC" frame="BODY">
+    <x>{p!r}</x> <y>{q!r}</y> <z>{r!r}</z>
+  </attitude_rate>"""
         return f"""<?xml version="1.0"?>
 <initialize name="skybridge" version="2.0">
   <position frame="ECEF">
@@ -108,10 +116,16 @@ class InitialState:
     <roll>{self.roll_deg!r}</roll> <pitch>{self.pitch_deg!r}</pitch> <yaw>{self.heading_deg!r}</yaw>
   </orientation>
   <velocity unit="FT/SEC" frame="LOCAL">
-    <x>{v_north!r}</x> <y>{v_east!r}</y> <z>0.0</z>
-  </velocity>
+    <x>{v_north!r}</x> <y>{v_east!r}</y> <z>{v_down!r}</z>
+  </velocity>{rates}
 </initialize>
 """
+
+    def _level_ground_velocity_fps(self) -> tuple[float, float, float]:
+        tas_fps = self.airspeed_kcas * FPS_PER_KT / math.sqrt(isa_density_ratio(self.altitude_ft))
+        psi = math.radians(self.heading_deg)
+        wind_north, wind_east = self.wind_north_east_fps()
+        return tas_fps * math.cos(psi) + wind_north, tas_fps * math.sin(psi) + wind_east, 0.0
 
     def wind_north_east_fps(self) -> tuple[float, float]:
         """The wind velocity (ft/s north, east): it blows *from* ``wind_from_deg``."""

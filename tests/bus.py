@@ -61,6 +61,14 @@ def subscribe_states(
     return session.declare_subscriber(keys.verb("state"), on_sample)
 
 
+def matched_publisher(session, key: str):
+    """A publisher on ``key`` once the bridge's subscription has reached it (puts sent before
+    that are dropped by Zenoh, as on any pub/sub bus)."""
+    publisher = session.declare_publisher(key)
+    assert wait_until(lambda: publisher.matching_status.matching)
+    return publisher
+
+
 def wait_until(predicate, timeout: float = 10.0, interval: float = 0.02) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

@@ -31,17 +31,9 @@ from bridge.server import Bridge
 from bridge.session import open_session
 from bridge.sims import SIMS
 from skybridge.cli import main
-from tests.bus import subscribe_states, wait_until
+from tests.bus import matched_publisher, subscribe_states, wait_until
 
 SHORT_EPISODES_S = 3.0
-
-
-def matched_publisher(session, key: str):
-    """A publisher on ``key`` once the bridge's subscription has reached it (puts sent before
-    that are dropped by Zenoh, as on any pub/sub bus)."""
-    publisher = session.declare_publisher(key)
-    assert wait_until(lambda: publisher.matching_status.matching)
-    return publisher
 
 
 def assert_same_infos(got: dict, want: dict) -> None:

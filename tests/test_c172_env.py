@@ -245,6 +245,38 @@ def test_wind_blows_from_where_it_is_said_to(make_env):
     assert env.telemetry()["airspeed_kcas"] == pytest.approx(100.0, abs=3.0)
 
 
+def test_a_placement_takes_a_given_velocity_and_rotation_and_reads_them_back(make_env):
+    env = make_env("hold")
+    env.reset(seed=0)
+    env.step(CRUISE)
+    before = env.telemetry()
+    env.set_pose(velocity_north_fps=150.0, velocity_down_fps=-8.0, roll_rate_dps=5.0)
+    placed = env.telemetry()
+    assert placed["velocity_north_fps"] == pytest.approx(150.0, abs=1e-9)
+    assert placed["velocity_down_fps"] == pytest.approx(-8.0, abs=1e-9)
+    assert placed["velocity_east_fps"] == pytest.approx(before["velocity_east_fps"], abs=1e-9)
+    assert placed["roll_rate_dps"] == pytest.approx(5.0, abs=1e-9)
+    assert placed["pitch_rate_dps"] == pytest.approx(before["pitch_rate_dps"], abs=1e-9)
+    assert placed["altitude_ft"] == pytest.approx(before["altitude_ft"], abs=1e-6)
+    env.step(CRUISE)
+    assert env.telemetry()["altitude_ft"] > placed["altitude_ft"]  # climbing at 8 ft/s
+    env.set_pose(altitude_ft=5000.0)  # without velocity fields: level, no rotation
+    level = env.telemetry()
+    assert level["velocity_down_fps"] == pytest.approx(0.0, abs=1e-9)
+    assert level["roll_rate_dps"] == pytest.approx(0.0, abs=1e-2)  # the Earth's turn only
+
+
+def test_a_placement_refuses_an_airspeed_beside_a_velocity_untouched(make_env):
+    env = make_env("hold")
+    env.reset(seed=0)
+    before = env.telemetry()
+    with pytest.raises(ValueError, match="airspeed_kcas or the velocity"):
+        env.set_pose(airspeed_kcas=90.0, velocity_east_fps=10.0, altitude_ft=100.0)
+    with pytest.raises(ValueError, match="roll_rate_dps"):
+        env.set_pose(roll_rate_dps=math.nan)
+    assert env.telemetry() == before
+
+
 def test_trimmed_start_reports_trim(make_env):
     env = make_env("hold-trimmed")
     _, info = env.reset(seed=0)

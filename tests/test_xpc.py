@@ -16,10 +16,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from bridge.client import RemoteEnv
+from bridge.protocol import Control, Keys, encode
 from bridge.session import open_session
 from sim.units import M_PER_FT as FT
 from skybridge.cli import main
-from tests.bus import serving_xpc, wait_until
+from tests.bus import matched_publisher, serving_xpc, wait_until
 
 NO_CHANGE = -998.0
 
@@ -308,6 +309,32 @@ def test_what_a_client_writes_reads_back_at_once_on_a_real_time_bridge(router_en
         assert client.getd([throttle])[0][0] == 0.875  # then as the bridge flies it
 
 
+def test_reads_show_the_controls_flying_the_aircraft_whoever_sent_them(router_endpoint, hosted):
+    """An autopilot on the bus (a Control, as `skybridge agent fly` sends) takes over from an
+    XPC client: getCTRL and the yoke and throttle datarefs show its controls once they fly."""
+    controls = [
+        "sim/joystick/yoke_pitch_ratio",
+        "sim/joystick/yoke_roll_ratio",
+        "sim/joystick/yoke_heading_ratio",
+        "sim/flightmodel/engine/ENGN_thro",
+    ]
+    with serving(router_endpoint, hosted) as (server, client, _, _):
+        client.ctrl(0.5, 0.25, -0.25, 0.875)
+        assert client.getc(0)[:4] == (0.5, 0.25, -0.25, 0.875)
+        session = open_session(connect=[router_endpoint])
+        try:
+            autopilot = matched_publisher(session, Keys("c172", "xpc").instance_verb(0, "ctrl"))
+            # aileron, elevator (+ pulls), rudder (+ yaws right), throttle (-1..1)
+            autopilot.put(encode(Control(action=[-0.5, 0.25, 0.125, 0.0])))
+            assert wait_until(lambda: client.getc(0)[:4] == (0.25, -0.5, 0.125, 0.5))
+        finally:
+            session.close()
+        assert [row[0] for row in client.getd(controls)] == [0.25, -0.5, 0.125, 0.5]
+        client.ctrl(NO_CHANGE, 0.75, NO_CHANGE, NO_CHANGE)  # -998 keeps what flies
+        assert client.getc(0)[:4] == (0.25, 0.75, 0.125, 0.5)
+        assert server.counts["rejected"] == server.counts["malformed"] == 0
+
+
 def test_position_and_attitude_datarefs_place_the_aircraft_as_x_plane_does(router_endpoint, hosted):
     """A gym that resets by sendDREFs: one datagram of X-Plane's local position (x east, y up,
     z south, around lat_ref / lon_ref) and attitude places the aircraft once, and they read
@@ -339,6 +366,43 @@ def test_position_and_attitude_datarefs_place_the_aircraft_as_x_plane_does(route
         assert wait_until(lambda: server.counts["rejected"] == 1)  # roll past 180 deg
         assert client.getd([position + "phi"])[0][0] == pytest.approx(-4.0, abs=0.01)
         assert client.getc()[1] == 0.0  # the refused datagram's yoke write: not done
+        assert server.counts["malformed"] == 0
+
+
+def test_velocity_and_rate_datarefs_after_a_posi_set_the_motion_as_x_plane_does(
+    router_endpoint, hosted
+):
+    """A teleport gym's reset (QPlane's shape): sendPOSI, then one sendDREFs of the local
+    velocity (m/s: x east, y up, z south), accelerations and body rates. The motion reads back
+    as written and the next step flies it; the accelerations are X-Plane's own outputs."""
+    position = "sim/flightmodel/position/"
+    with lockstep_xpc(router_endpoint, hosted, "motion-reset", seed=2) as (server, client):
+        gym_step(client, (0.0, 0.0, 0.0, 0.75))
+        client.posi(47.4, -122.3, 1800.0, 0.0, 0.0, 90.0)
+        motion = {
+            position + "local_vx": [45.0],  # east
+            position + "local_vy": [2.0],  # climbing
+            position + "local_vz": [-10.0],  # north
+            **{position + f"local_a{axis}": [0.0] for axis in "xyz"},
+            position + "P": [3.0],
+            position + "Qrad": [math.radians(-1.5)],
+            position + "R": [0.5],
+        }
+        client.drefs(motion)
+        names = [position + n for n in ("local_vx", "local_vy", "local_vz", "P", "Q", "R")]
+        assert [row[0] for row in client.getd(names)] == pytest.approx(
+            [45.0, 2.0, -10.0, 3.0, -1.5, 0.5], abs=1e-4
+        )
+        assert client.getp()[:3] == pytest.approx((47.4, -122.3, 1800.0), abs=1e-5)  # float32
+        local = [position + n for n in ("local_x", "local_y", "local_z")]
+        x0, y0, z0 = (row[0] for row in client.getd(local))
+        gym_step(client, (0.0, 0.0, 0.0, 0.75))  # 0.1 s of the motion just set
+        x1, y1, z1 = (row[0] for row in client.getd(local))
+        assert x1 - x0 == pytest.approx(4.5, abs=0.3)
+        assert y1 - y0 == pytest.approx(0.2, abs=0.1)
+        assert z1 - z0 == pytest.approx(-1.0, abs=0.3)
+        client.drefs({position + "local_vx": [300.0]})  # 580 kt: past what the bridge places
+        assert wait_until(lambda: server.counts["rejected"] == 1)
         assert server.counts["malformed"] == 0
 
 
@@ -476,10 +540,10 @@ def test_a_lockstep_bridge_moves_one_agent_step_per_turn_of_the_clients_loop(
             clocks = [step[CLOCK][0] for step in flight]
             assert clocks == pytest.approx([0.1 * k for k in range(1, 16)], abs=1e-4)
             assert server.counts["steps"] == 15
-            # Once the bridge publishes to the adapter, a turn's 12 reads come from the state
-            # its step published: its 4 other datagrams (getCTRL, resume, CTRL, pause) answer
-            # without reading the aircraft.
-            assert server.counts["handled"] - server.counts["state_reads"] == queried + 4 * 5
+            # Once the bridge publishes to the adapter, a turn's 12 reads and its getCTRL (the
+            # controls that flew) come from the state its step published: its 3 other
+            # datagrams (resume, CTRL, pause) answer without reading the aircraft.
+            assert server.counts["handled"] - server.counts["state_reads"] == queried + 3 * 5
             time.sleep(0.3)  # wall time moves nothing
             assert client.getd([CLOCK])[0][0] == pytest.approx(1.5, abs=1e-4)
             client.pause(0)  # free-running: one step per CTRL, taken at the next read
