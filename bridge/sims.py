@@ -41,16 +41,25 @@ class SimSpec:
     target_fields: tuple[str, ...] = ()
     # A multi-agent sim names its agents; its instances step with ``step_agents``.
     agents: Callable[[Any], list[str]] | None = None
-    # ``make`` with the episode's time limit set (seconds), for a sim that has one.
-    make_timed: Callable[[str, float], Any] | None = None
+    # ``make`` with overrides of the variant's task (nested dicts, as sim.tasks.make_task takes
+    # them), for a sim made from typed tasks.
+    make_with_task: Callable[[str, dict[str, Any]], Any] | None = None
 
-    def with_episode_s(self, seconds: float) -> SimSpec:
-        """This sim with every episode's time limit at ``seconds``; ValueError if it has none
-        to set (the limit's own range is checked when an env is made)."""
-        if self.make_timed is None:
-            raise ValueError(f"sim {self.name!r} has no episode time limit to set")
-        make_timed = self.make_timed
-        return dataclasses.replace(self, make=lambda variant: make_timed(variant, seconds))
+    def with_task(self, what: str, **overrides: Any) -> SimSpec:
+        """This sim with every env's task overridden; ValueError naming ``what`` (the setting
+        asked for) if its envs have no task (the values are checked when an env is made)."""
+        if self.make_with_task is None:
+            raise ValueError(f"sim {self.name!r} has no {what} to set")
+        earlier = self.make_with_task
+
+        def make_with_task(variant: str, more: dict[str, Any]) -> Any:
+            return earlier(variant, {**overrides, **more})  # distinct fields: the callers'
+
+        return dataclasses.replace(
+            self,
+            make=lambda variant: make_with_task(variant, {}),
+            make_with_task=make_with_task,
+        )
 
     def set_pose(self, env: gym.Env, pose: dict[str, float]) -> None:
         if not self.pose_fields:
@@ -72,8 +81,8 @@ def _c172(variant: str) -> gym.Env:
     return C172Env(variant)
 
 
-def _c172_timed(variant: str, episode_s: float) -> gym.Env:
-    return C172Env(variant, episode_s=episode_s)
+def _c172_with_task(variant: str, overrides: dict[str, Any]) -> gym.Env:
+    return C172Env(variant, **overrides)
 
 
 def _validate_c172_action(env: gym.Env, action: list[float]) -> None:
@@ -125,7 +134,7 @@ SIMS: dict[str, SimSpec] = {
         neutral_action=(0.0, 0.0, 0.0, 0.0),
         pose_fields=POSE_FIELDS,
         target_fields=("heading_deg", "altitude_ft"),
-        make_timed=_c172_timed,
+        make_with_task=_c172_with_task,
     ),
     "swarm": SimSpec(
         name="swarm",

@@ -358,6 +358,7 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
             airspeed_kcas=ic.airspeed_kcas + jitter(ic.airspeed_jitter_kts),
             wind_speed_kts=episode.weather.wind_speed_kts,
             wind_from_deg=episode.weather.wind_from_deg,
+            terrain_elevation_ft=ic.terrain_elevation_ft,
         )
         self._set_airframe(episode)
         self.sim.reset(
@@ -500,6 +501,7 @@ class C172Env(gym.Env[np.ndarray, np.ndarray]):
             wind_from_deg=weather.wind_from_deg,
             ground_velocity_fps=_vector(moving, VELOCITY_FIELDS) if velocity_given else None,
             body_rates_dps=_vector(moving, BODY_RATE_FIELDS) if rates_given else None,
+            terrain_elevation_ft=self._episode.initial.terrain_elevation_ft,
         )
         self.sim.reset(
             state,

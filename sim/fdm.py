@@ -94,6 +94,7 @@ class InitialState:
     wind_from_deg: float = 0.0
     ground_velocity_fps: tuple[float, float, float] | None = None
     body_rates_dps: tuple[float, float, float] | None = None
+    terrain_elevation_ft: float = 0.0  # MSL, of flat ground under the whole flight
 
     def to_ic_xml(self) -> str:
         """A JSBSim version-2 initialisation file for this state (it holds the ground velocity:
@@ -118,6 +119,7 @@ class InitialState:
   <velocity unit="FT/SEC" frame="LOCAL">
     <x>{v_north!r}</x> <y>{v_east!r}</y> <z>{v_down!r}</z>
   </velocity>{rates}
+  <elevation unit="FT">{self.terrain_elevation_ft!r}</elevation>
 </initialize>
 """
 

@@ -85,6 +85,10 @@ class InitialConditions:
     reset and moves the trimmed stick positions onto the trim tabs, so zero stick holds trimmed
     flight. ``info["trimmed"]`` says whether the trim converged and, if it did,
     ``info["trim_throttle"]`` holds the trimmed throttle in action units.
+    ``terrain_elevation_ft`` is the ground's elevation (MSL), flat under the whole flight: the
+    floor (:class:`Limits`), ``altitude_agl_ft`` and the turbulence's height stand on it. The
+    start's KSEA field is 433 ft (FAA airport data); sea level is the default, where every
+    figure in ``docs/`` was flown.
     """
 
     altitude_offset_ft: float = 0.0
@@ -100,6 +104,7 @@ class InitialConditions:
     latitude_deg: float = 47.4498
     longitude_deg: float = -122.3118
     trim: bool = False
+    terrain_elevation_ft: float = 0.0
 
     def __post_init__(self) -> None:
         _check_range(self, "altitude_offset_ft", -5000.0, 5000.0)
@@ -114,6 +119,7 @@ class InitialConditions:
         _check_range(self, "pitch_jitter_deg", 0.0, 10.0)
         _check_range(self, "latitude_deg", -89.0, 89.0)
         _check_range(self, "longitude_deg", -180.0, 180.0)
+        _check_range(self, "terrain_elevation_ft", -1500.0, 15_000.0)
         if not isinstance(self.trim, bool):
             raise ValueError(f"InitialConditions.trim must be a bool, got {self.trim!r}")
 

@@ -61,6 +61,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "lockstep, none (a day) in real time, where an ended episode holds the aircraft until a "
         "reset)",
     )
+    parser.add_argument(
+        "--terrain-ft",
+        type=float,
+        default=None,
+        metavar="FT",
+        help="the ground's elevation under the flight, ft MSL (c172; default: sea level; the "
+        "start's airport, KSEA, is 433)",
+    )
     add_bus_arguments(parser)
     parser.set_defaults(handler=run_bridge)
 
@@ -71,9 +79,12 @@ def run_bridge(args: argparse.Namespace) -> int:
     try:
         spec, variant = parse_sim(args.sim)
         if args.episode_s is not None:
-            spec = spec.with_episode_s(args.episode_s)
-        elif args.realtime is not None and spec.make_timed is not None:
-            spec = spec.with_episode_s(REALTIME_EPISODE_S)
+            spec = spec.with_task("episode time limit", episode_s=args.episode_s)
+        elif args.realtime is not None and spec.make_with_task is not None:
+            spec = spec.with_task("episode time limit", episode_s=REALTIME_EPISODE_S)
+        if args.terrain_ft is not None:
+            terrain = {"terrain_elevation_ft": args.terrain_ft}
+            spec = spec.with_task("terrain elevation", initial=terrain)
         check_name("bridge name", name)
         session = open_bus_session(args)
     except ValueError as exc:

@@ -1,5 +1,3 @@
-import dataclasses
-
 import pytest
 
 from bridge.server import Bridge
@@ -42,9 +40,7 @@ def hosted(router_endpoint):
     def host(
         name: str, count: int, speed: float | None = None, variant: str = "hold", **task
     ) -> Bridge:
-        spec = SIMS["c172"]
-        if task:
-            spec = dataclasses.replace(spec, make=lambda variant: C172Env(variant, **task))
+        spec = SIMS["c172"].with_task("task", **task) if task else SIMS["c172"]
         session = open_session(connect=[router_endpoint])
         bridge = Bridge(session, spec, variant, count, name, "skybridge", speed=speed)
         bridge.start()

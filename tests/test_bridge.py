@@ -310,6 +310,8 @@ def test_a_query_publishes_every_instance_it_moved_in_states_messages_of_at_most
     )
     try:
         assert wait_until(lambda: bridge._listened)
+        # The subscription must have reached the bridge's session, or its first put is dropped.
+        assert wait_until(lambda: bridge._state_pub.matching_status.matching)
         bridge.handle(bridge.keys.verb("reset"), encode(ResetRequest(seeds=list(range(count)))))
         first, second = received.get(timeout=10), received.get(timeout=10)
         assert [len(first.states), len(second.states)] == [STATES_PER_MESSAGE, 1]
@@ -323,9 +325,13 @@ def test_a_query_publishes_every_instance_it_moved_in_states_messages_of_at_most
         session.close()
 
 
-def test_bridge_episode_s_is_refused_clearly_where_it_cannot_apply(router_endpoint, capsys):
+def test_bridge_task_settings_are_refused_clearly_where_they_cannot_apply(router_endpoint, capsys):
     bridge = ["bridge", "--connect", router_endpoint]
     assert main([*bridge, "--sim", "swarm:exp9", "--episode-s", "60"]) == 2
     assert "no episode time limit to set" in capsys.readouterr().err
     assert main([*bridge, "--episode-s", "-5"]) == 2  # the C172's range: 0.1 s to a day
     assert "episode_s" in capsys.readouterr().err
+    assert main([*bridge, "--sim", "drone", "--terrain-ft", "433"]) == 2
+    assert "no terrain elevation to set" in capsys.readouterr().err
+    assert main([*bridge, "--terrain-ft", "nan"]) == 2
+    assert "terrain_elevation_ft" in capsys.readouterr().err

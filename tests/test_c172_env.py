@@ -277,6 +277,20 @@ def test_a_placement_refuses_an_airspeed_beside_a_velocity_untouched(make_env):
     assert env.telemetry() == before
 
 
+def test_the_floor_stands_on_the_configured_terrain(make_env):
+    env = make_env("hold", initial={"terrain_elevation_ft": 433.0})
+    env.reset(seed=0)
+    start = env.telemetry()
+    assert start["altitude_agl_ft"] == pytest.approx(start["altitude_ft"] - 433.0, abs=0.5)
+    env.set_pose(altitude_ft=520.0)  # 87 ft above the ground: under the 100 ft floor
+    assert env.telemetry()["altitude_agl_ft"] == pytest.approx(87.0, abs=0.5)
+    _, _, terminated, _, info = env.step(CRUISE)
+    assert terminated
+    assert info["termination_reason"] == "altitude_floor"
+    with pytest.raises(ValueError, match="terrain_elevation_ft"):
+        C172Env("hold", initial={"terrain_elevation_ft": 20_000.0})
+
+
 def test_trimmed_start_reports_trim(make_env):
     env = make_env("hold-trimmed")
     _, info = env.reset(seed=0)

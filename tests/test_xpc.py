@@ -406,6 +406,20 @@ def test_velocity_and_rate_datarefs_after_a_posi_set_the_motion_as_x_plane_does(
         assert server.counts["malformed"] == 0
 
 
+def test_the_ground_stands_at_the_configured_terrain_elevation(router_endpoint, hosted):
+    """On a bridge whose terrain is KSEA's field (433 ft), y_agl reads above it, and a POSI
+    below the task's floor over it ends the flight as a crash the client sees."""
+    position = "sim/flightmodel/position/"
+    terrain = {"terrain_elevation_ft": 433.0}
+    with lockstep_xpc(router_endpoint, hosted, "terrain", seed=1, initial=terrain) as (_, client):
+        gym_step(client, (0.0, 0.0, 0.0, 0.75))
+        (elevation,), (y_agl,) = client.getd([position + "elevation", position + "y_agl"])
+        assert y_agl == pytest.approx(elevation - 433.0 * FT, abs=0.5)
+        client.posi(NO_CHANGE, NO_CHANGE, 433.0 * FT + 20.0, 0.0, 0.0, NO_CHANGE)  # 66 ft up
+        gym_step(client, (0.0, 0.0, 0.0, 0.75))
+        assert client.getd(["sim/flightmodel2/misc/has_crashed"]) == [(1.0,)]  # under 100 ft
+
+
 def test_switches_and_cockpit_datarefs_read_back_what_was_written(router_endpoint, hosted):
     """Gear handle, flaps and speedbrake (CTRL, POSI, DREF) and cockpit settings (DREF) are
     held and read back as written, as X-Plane holds them; out of range, a write is refused
@@ -511,8 +525,8 @@ def gym_step(client: XpcClient, action: tuple[float, float, float, float]) -> di
 
 
 @contextlib.contextmanager
-def lockstep_xpc(router_endpoint, hosted, name: str, seed: int):
-    hosted(name, 1)
+def lockstep_xpc(router_endpoint, hosted, name: str, seed: int, **task):
+    hosted(name, 1, **task)
     with contextlib.ExitStack() as stack:
         session = open_session(connect=[router_endpoint])
         stack.callback(session.close)
