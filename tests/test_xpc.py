@@ -118,6 +118,20 @@ def serving(router_endpoint, hosted, getp_size: int = 34):
         yield server, client, probes, thread
 
 
+@contextlib.contextmanager
+def xpc_on(router_endpoint, hosted, name: str, seed: int | None = None, **bridge):
+    """One aircraft on bridge ``name`` (lockstep unless ``bridge`` gives a speed), the adapter
+    and a client: the server and the client."""
+    hosted(name, 1, **bridge)
+    with contextlib.ExitStack() as stack:
+        session = open_session(connect=[router_endpoint])
+        stack.callback(session.close)
+        server, _ = stack.enter_context(serving_xpc(session, name, seed=seed))
+        client = XpcClient(server.address[1])
+        stack.callback(client.close)
+        yield server, client
+
+
 def test_reads_positions_controls_and_datarefs(router_endpoint, hosted):
     with serving(router_endpoint, hosted) as (server, client, (probe, _), _):
         lat, lon, alt_m, pitch, roll, heading, gear = client.getp(0)
@@ -238,13 +252,8 @@ def test_pauses_controls_and_places_the_aircraft(router_endpoint, hosted):
 def test_posi_sentinels_keep_their_values_before_any_conversion(router_endpoint, hosted):
     """-998 means "unchanged" for every POSI value, the heading too (-998 % 360 is 82 deg),
     so an all -998 POSI moves nothing (a lockstep aircraft: its state only changes if set)."""
-    hosted("xpc-lockstep", 1)
     with contextlib.ExitStack() as stack:
-        session = open_session(connect=[router_endpoint])
-        stack.callback(session.close)
-        server, _ = stack.enter_context(serving_xpc(session, "xpc-lockstep"))
-        client = XpcClient(server.address[1])
-        stack.callback(client.close)
+        server, client = stack.enter_context(xpc_on(router_endpoint, hosted, "xpc-lockstep"))
         probe = RemoteEnv("c172", "xpc-lockstep", 0, connect=[router_endpoint])
         stack.callback(probe.close)
         probe.reset(seed=4)
@@ -340,7 +349,7 @@ def test_position_and_attitude_datarefs_place_the_aircraft_as_x_plane_does(route
     z south, around lat_ref / lon_ref) and attitude places the aircraft once, and they read
     back as written; a pose the bridge refuses is refused with the datagram's other writes."""
     position = "sim/flightmodel/position/"
-    with lockstep_xpc(router_endpoint, hosted, "dref-reset", seed=5) as (server, client):
+    with xpc_on(router_endpoint, hosted, "dref-reset", seed=5) as (server, client):
         gym_step(client, (0.0, 0.0, 0.0, 0.75))
         references = client.getd([position + "lat_ref", position + "lon_ref"])
         lat_ref, lon_ref = (row[0] for row in references)
@@ -376,7 +385,7 @@ def test_velocity_and_rate_datarefs_after_a_posi_set_the_motion_as_x_plane_does(
     velocity (m/s: x east, y up, z south), accelerations and body rates. The motion reads back
     as written and the next step flies it; the accelerations are X-Plane's own outputs."""
     position = "sim/flightmodel/position/"
-    with lockstep_xpc(router_endpoint, hosted, "motion-reset", seed=2) as (server, client):
+    with xpc_on(router_endpoint, hosted, "motion-reset", seed=2) as (server, client):
         gym_step(client, (0.0, 0.0, 0.0, 0.75))
         client.posi(47.4, -122.3, 1800.0, 0.0, 0.0, 90.0)
         motion = {
@@ -411,7 +420,7 @@ def test_the_ground_stands_at_the_configured_terrain_elevation(router_endpoint, 
     below the task's floor over it ends the flight as a crash the client sees."""
     position = "sim/flightmodel/position/"
     terrain = {"terrain_elevation_ft": 433.0}
-    with lockstep_xpc(router_endpoint, hosted, "terrain", seed=1, initial=terrain) as (_, client):
+    with xpc_on(router_endpoint, hosted, "terrain", seed=1, initial=terrain) as (_, client):
         gym_step(client, (0.0, 0.0, 0.0, 0.75))
         (elevation,), (y_agl,) = client.getd([position + "elevation", position + "y_agl"])
         assert y_agl == pytest.approx(elevation - 433.0 * FT, abs=0.5)
@@ -524,18 +533,6 @@ def gym_step(client: XpcClient, action: tuple[float, float, float, float]) -> di
     return {"state": state, "posi": posi, "crashed": crashed, **singles}
 
 
-@contextlib.contextmanager
-def lockstep_xpc(router_endpoint, hosted, name: str, seed: int, **task):
-    hosted(name, 1, **task)
-    with contextlib.ExitStack() as stack:
-        session = open_session(connect=[router_endpoint])
-        stack.callback(session.close)
-        server, _ = stack.enter_context(serving_xpc(session, name, seed=seed))
-        client = XpcClient(server.address[1])
-        stack.callback(client.close)
-        yield server, client
-
-
 CLOCK = "sim/time/total_running_time_sec"
 
 
@@ -547,7 +544,7 @@ def test_a_lockstep_bridge_moves_one_agent_step_per_turn_of_the_clients_loop(
     same flight on a fresh bridge and adapter."""
     flights = []
     for name in ("lockstep-a", "lockstep-b"):
-        with lockstep_xpc(router_endpoint, hosted, name, seed=11) as (server, client):
+        with xpc_on(router_endpoint, hosted, name, seed=11) as (server, client):
             flight = [gym_step(client, (0.0625, -0.125, 0.0, 0.75)) for _ in range(10)]
             queried = server.counts["handled"] - server.counts["state_reads"]
             flight += [gym_step(client, (0.0625, -0.125, 0.0, 0.75)) for _ in range(5)]
@@ -577,7 +574,7 @@ def test_a_lockstep_crash_holds_until_a_posi_places_the_aircraft(router_endpoint
     """Full nose-down at full throttle ends the flight in a failure: the aircraft then reads
     as X-Plane's crash (has_crashed, on the ground, engine stopped) and holds still, turn
     after turn, until a POSI places it, which starts a new flight there."""
-    with lockstep_xpc(router_endpoint, hosted, "lockstep-crash", seed=2) as (server, client):
+    with xpc_on(router_endpoint, hosted, "lockstep-crash", seed=2) as (server, client):
         for _ in range(600):
             step = gym_step(client, (-1.0, 0.0, 0.0, 1.0))
             if step["crashed"]:
@@ -604,13 +601,8 @@ def test_a_lockstep_crash_holds_until_a_posi_places_the_aircraft(router_endpoint
 def test_a_real_time_crash_holds_still_until_a_posi_starts_a_new_flight(router_endpoint, hosted):
     """A real-time bridge no longer starts a new episode by itself after a failure: the
     aircraft holds where it crashed, reads as crashed, and a POSI places it and flies on."""
-    hosted("rt-crash", 1, speed=4.0, variant="hold-trimmed", episode_s=900.0)
-    with contextlib.ExitStack() as stack:
-        session = open_session(connect=[router_endpoint])
-        stack.callback(session.close)
-        server, _ = stack.enter_context(serving_xpc(session, "rt-crash"))
-        client = XpcClient(server.address[1])
-        stack.callback(client.close)
+    real_time = {"speed": 4.0, "variant": "hold-trimmed", "episode_s": 900.0}
+    with xpc_on(router_endpoint, hosted, "rt-crash", **real_time) as (server, client):
         crashed = "sim/flightmodel2/misc/has_crashed"
         assert wait_until(lambda: client.getd([CLOCK])[0][0] > 0.5)
         assert client.getd([crashed]) == [(0.0,)]
