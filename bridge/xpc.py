@@ -371,7 +371,9 @@ class XpcServer:
         self.resets = [0] * self.count  # the episodes this adapter started, per aircraft
         # Each aircraft's telemetry as of its latest move (see _telemetry): None until known.
         self.latest: list[Telemetry | None] = [None] * self.count
-        self._posed: list[Telemetry | None] = [None] * self.count  # real time: awaited POSI
+        # The state this adapter's last move published, awaited: the states before it are older
+        # (real time: a POSI's; lockstep: any move's, whose own reply already gave it).
+        self._posed: list[Telemetry | None] = [None] * self.count
         # Controls this adapter held since the latest state that flew them (real time: the
         # bridge flies them from its next tick; lockstep: the next step). Until then X-Plane
         # would already show them, so the reads do; after it, the reads show what flies.
@@ -400,15 +402,10 @@ class XpcServer:
         self._events = session.declare_subscriber(
             self.keys.instance_verb("*", "event"), self._on_event
         )
-        self._states = (
-            None
-            if self.lockstep
-            else session.declare_subscriber(self.keys.verb("state"), self._on_states)
-        )
+        self._states = session.declare_subscriber(self.keys.verb("state"), self._on_states)
 
     def close(self) -> None:
-        if self._states is not None:
-            self._states.undeclare()
+        self._states.undeclare()
         self._events.undeclare()
         for publisher in self._ctrl:
             publisher.undeclare()
@@ -445,10 +442,11 @@ class XpcServer:
                 posed = self._posed[ac]
                 if posed is not None:
                     if state.telemetry != posed:
-                        continue  # put before this adapter's POSI
+                        continue  # put before this adapter's last move
                     self._posed[ac] = None
-                self.latest[ac] = state.telemetry
-                self._commanded[ac] = False
+                self.latest[ac] = state.telemetry  # lockstep: another pilot's move, too
+                if not self.lockstep:  # lockstep: only this adapter's own step flies its controls
+                    self._commanded[ac] = False
             self._latest_changed.notify_all()
 
     # -- the loop -------------------------------------------------------------------------------
@@ -520,7 +518,8 @@ class XpcServer:
 
         On a lockstep bridge, after the step the client's loop is due: each move of the
         adapter's reads the state it left in the same round trip (:meth:`_move`), and the
-        adapter is the aircraft's only pilot. On a real-time bridge: the latest state the
+        states the bridge publishes for other clients' moves follow. On a real-time bridge: the
+        latest state the
         bridge published; after a POSI, the one it published for the pose (at most
         :data:`STATE_WAIT_S` away: the bridge puts it right after the reply). Until a state is
         known, or if none comes in time, the read asks the bridge: a query, never a stale
@@ -554,6 +553,8 @@ class XpcServer:
         if self.lockstep:
             reply, telemetry = self._query_then_get(ac, verb, request, reply_type)
             with self._latest_changed:
+                if self.latest[ac] != telemetry:  # its state has not come yet: skip older ones
+                    self._posed[ac] = telemetry
                 self.latest[ac] = telemetry
                 if verb == "step":
                     self._commanded[ac] = False

@@ -113,6 +113,9 @@ def check_ground_station_and_xpc(clients: Clients) -> None:
     assert reply[:4] == b"POSI"
     altitude_m = struct.unpack_from("<fff", reply, 6)[2]
     assert 5000 < altitude_m / M_PER_FT < 7000
+    # The XPC client sees the autopilot fly (it moves the lockstep aircraft, not the adapter).
+    positions = {struct.unpack_from("<ff", r, 6) for r in clients.posi}
+    assert len(positions) > 10
 
 
 def recorded(path: Path, topic: str) -> list[dict]:

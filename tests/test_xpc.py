@@ -11,6 +11,7 @@ import socket
 import struct
 import time
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -534,6 +535,25 @@ def gym_step(client: XpcClient, action: tuple[float, float, float, float]) -> di
 
 
 CLOCK = "sim/time/total_running_time_sec"
+
+
+def test_a_lockstep_adapter_follows_another_pilot_that_flies_the_aircraft(router_endpoint, hosted):
+    """As `skybridge up` runs: an autopilot on the bus resets and steps a lockstep aircraft the
+    XPC client only watches. A read before the first reset does not stick: the reads follow
+    the states the bridge publishes."""
+    with contextlib.ExitStack() as stack:
+        server, client = stack.enter_context(xpc_on(router_endpoint, hosted, "watched"))
+        pilot = RemoteEnv("c172", "watched", 0, connect=[router_endpoint])
+        stack.callback(pilot.close)
+        client.getp()  # before any episode: whatever the bridge holds
+        pilot.reset(seed=3)
+        for _ in range(20):
+            pilot.step(np.array([0.0, 0.0, 0.0, 0.5], dtype=np.float32))
+        flown = pilot.telemetry(["time_s", "altitude_ft"])
+        assert flown["time_s"] == pytest.approx(2.0, abs=1e-6)
+        assert wait_until(lambda: client.getd([CLOCK])[0][0] == pytest.approx(2.0, abs=1e-4))
+        assert client.getp()[2] == pytest.approx(flown["altitude_ft"] * FT, abs=0.01)
+        assert server.counts["steps"] == 0  # the adapter moved nothing
 
 
 def test_a_lockstep_bridge_moves_one_agent_step_per_turn_of_the_clients_loop(
