@@ -23,13 +23,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.util
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 from hosts import start_bridge
+from nasa_client import connect, load_nasa_client, start_adapter
 
 from bridge.session import open_session
 
@@ -56,38 +54,6 @@ READ_14 = [
     "sim/flightmodel/engine/ENGN_running",
 ]
 XPLANE_TURNS_PER_S = 10.0  # X-Plane runs in real time: a 10 Hz gym gets 10 turns a second
-
-
-def load_nasa_client(folder: Path):
-    """NASA's ``xpc`` module from ``folder`` (its package directory inside)."""
-    init = folder / "xpc" / "__init__.py"
-    if not init.is_file():
-        sys.exit(f"no NASA XPC client at {init}: give --nasa-client the Python3/src folder")
-    spec = importlib.util.spec_from_file_location("xpc", init)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def start_adapter(router: str, bridge: str, port: int) -> subprocess.Popen:
-    command = [sys.executable, "-m", "skybridge", "xpc", "--bridge", bridge, "--port", str(port)]
-    command += ["--seed", "0", "--connect", router]
-    return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-
-
-def connect(xpc, port: int, timeout_s: float = 60.0):
-    """A NASA client on ``port`` once the adapter answers."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        client = xpc.XPlaneConnect(xpHost="127.0.0.1", xpPort=port, timeout=200)
-        try:
-            client.getPOSI()
-            return client
-        except Exception:  # NASA's client raises a bare Exception on a timeout
-            client.close()
-            if time.monotonic() > deadline:
-                sys.exit(f"no XPC adapter answered on udp 127.0.0.1:{port}")
-            time.sleep(0.5)
 
 
 def gym_turn(client, action: list[float]) -> list[float]:
