@@ -61,6 +61,7 @@ START_MOTION = [
     *(POSITION + f"local_v{axis}" for axis in "xyz"),
     *(POSITION + axis for axis in "PQR"),
 ]
+PROGRESS_EVERY = 10_000  # steps between progress lines
 # Our PPO's settings (agent/ppo.py, agent/agent_sims.py) where SB3 has them: 16 envs x 64 steps
 # an update there, 1,024 steps of the one env here.
 SB3_PPO_SETTINGS: dict[str, Any] = {
@@ -247,9 +248,13 @@ def main() -> None:
             return path.with_suffix(".zip")
 
         class Checks(BaseCallback):
-            next_check = args.check_every
+            next_check, next_progress = args.check_every, PROGRESS_EVERY
 
             def _on_step(self) -> bool:
+                if self.num_timesteps >= self.next_progress:
+                    self.next_progress += PROGRESS_EVERY
+                    rate = self.num_timesteps / clock.elapsed()
+                    print(f"  {self.num_timesteps:,} steps, {rate:,.0f} steps/s", flush=True)
                 if self.num_timesteps >= self.next_check:
                     self.next_check += args.check_every
                     check(run, clock, self.num_timesteps, save, args.eval_workers)
