@@ -18,7 +18,7 @@ criterion (:mod:`agent.best_policy`: 0 crashes and >= 95 % in band over S1 seeds
 process, as ``bench/train_c172.py`` checks every learner; at the end it also flies
 ``--xpc-episodes`` seeded 300 s episodes back through XPC. Printed: steps per second, the
 simulated seconds per wall second against X-Plane's real time, and each check. The run's
-folder (``runs/xpc-sb3-<time>``) holds the policies, a JSON of the figures and a PNG of the
+folder (``runs/xpc-sb3-seed<seed>-<time>``) holds the policies, a JSON of the figures and a PNG of the
 checks.
 
     python bench/xpc_sb3.py --nasa-client PATH [--budget 400000] [--check-every 100000]
@@ -212,7 +212,7 @@ def main() -> None:
     from stable_baselines3.common.utils import LinearSchedule
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-    folder = Path("runs") / time.strftime("xpc-sb3-%Y%m%d-%H%M%S")
+    folder = Path("runs") / time.strftime(f"xpc-sb3-seed{args.seed}-%Y%m%d-%H%M%S")
     folder.mkdir(parents=True)
     run = Run("sb3-ppo-xpc", folder)
     with contextlib.ExitStack() as stack:
