@@ -231,8 +231,10 @@ class MADDPG:
         flat_obs = flat_obs.expand(critics, batch, flat_obs.shape[-1])
         return torch.cat([flat_obs, actions.reshape(critics, batch, -1)], -1)
 
-    def update(self) -> dict[str, float]:
-        """One critic and one actor step for every agent, then the Polyak target update."""
+    def update(self) -> dict[str, np.ndarray]:
+        """One critic and one actor step for every agent, then the Polyak target update; the
+        losses, one per agent (``q_loss``: its critic's squared TD error, ``p_loss``: minus its
+        critic's value of its policy)."""
         config, n = self.config, len(self.agents)
         obs, actions, rewards, next_obs = self.buffer.sample(config.batch_size)
         with torch.no_grad():
@@ -243,7 +245,8 @@ class MADDPG:
             target = rewards.T + config.gamma * q_next
         joint = actions.expand(n, *actions.shape)
         q = self.critic(self._critic_input(obs, joint))[..., 0]
-        critic_loss = (q - target).pow(2).mean(1).sum()
+        critic_losses = (q - target).pow(2).mean(1)  # one per agent's critic
+        critic_loss = critic_losses.sum()
         self.critic_optimizer.zero_grad()
         critic_loss.backward()
         clip_per_agent(list(self.critic.parameters()), config.max_grad_norm)
@@ -270,7 +273,10 @@ class MADDPG:
                 for p, tp in zip(net.parameters(), target_net.parameters(), strict=True):
                     tp.lerp_(p, config.tau)
         self.updates += 1
-        return {"q_loss": critic_loss.item() / n, "p_loss": -q_policy.mean().item()}
+        return {
+            "q_loss": critic_losses.detach().numpy(),
+            "p_loss": -q_policy.mean(1).detach().numpy(),
+        }
 
     def _act(self, observations: list[np.ndarray]) -> np.ndarray:
         """Exploration actions ``(agents, B, 5)`` for padded observations."""
@@ -293,7 +299,7 @@ class MADDPG:
         (every world finishes its episode at the same step)."""
         config, width = self.config, self.buffer.obs.shape[-1]
         observations = self.worlds.reset(self._seeds())
-        returns = np.zeros(config.num_envs)
+        returns = np.zeros((config.num_envs, len(self.agents)))  # per world and agent
         due, losses, started = 0, {}, time.perf_counter()
         round_start = self.global_step
         while self.global_step < total_steps and not should_stop():
@@ -306,7 +312,7 @@ class MADDPG:
                 rewards,
                 pad_observations(next_observations, width).transpose(1, 0, 2),
             )
-            returns += rewards.sum(1)
+            returns += rewards
             self.global_step += config.num_envs
             observations = next_observations
             if self.buffer.size >= config.learning_starts:
@@ -324,12 +330,19 @@ class MADDPG:
                     "global_step": self.global_step,
                     "episodes": config.num_envs,
                     "gradient_steps": self.updates,
-                    "mean_return": float(returns.mean()),
+                    "mean_return": float(returns.sum(1).mean()),
                     "mean_length": float(self.experiment.episode_steps),
                     "in_band_pct": None,
                     "failures": 0,
                     "steps_per_s": (self.global_step - round_start) / max(elapsed, 1e-9),
-                    "losses": dict(losses),
+                    "losses": {name: float(value.mean()) for name, value in losses.items()},
+                    "agents": {
+                        agent: {
+                            "mean_return": float(returns[:, i].mean()),
+                            **{name: float(value[i]) for name, value in losses.items()},
+                        }
+                        for i, agent in enumerate(self.agents)
+                    },
                 }
                 self.history.append(record)
                 if on_log is not None:

@@ -30,6 +30,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
+from torch.distributions import Normal
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from agent.a2c import A2C, A2CConfig
@@ -174,8 +175,9 @@ class Trainer:
             )
         while self.global_step < total_steps and not should_stop():
             started = time.perf_counter()
+            learning_rate = self.learning_rate(total_steps)
             for group in self.algorithm.optimizer.param_groups:
-                group["lr"] = self.learning_rate(total_steps)
+                group["lr"] = learning_rate
             rollout, stats = self._collector.collect(on_step)
             losses = self.algorithm.update(rollout)
             if self.averaged_actor is not None:
@@ -187,11 +189,20 @@ class Trainer:
                 "global_step": self.global_step,
                 "steps_per_s": self.config.batch_size / (time.perf_counter() - started),
                 **stats.summary(),
+                "learning_rate": learning_rate,
+                "action_std": self.action_std(rollout.obs[rollout.valid]),
                 "losses": losses,
             }
             self.history.append(record)
             if on_update is not None:
                 on_update(record)
+
+    def action_std(self, obs: torch.Tensor) -> float | None:
+        """The Gaussian actor's standard deviation at ``obs``, averaged over states and actions
+        (None for an actor of another distribution)."""
+        with torch.no_grad():
+            distribution = self.model.actor(obs)
+        return float(distribution.stddev.mean()) if isinstance(distribution, Normal) else None
 
     def learning_rate(self, total_steps: int) -> float:
         """The next update's rate: annealed to 0 at ``total_steps`` with ``anneal_lr``, and

@@ -15,6 +15,9 @@ Writes into the run folder (default ``runs/train-<algo>-<time>``):
 * ``policy.pt``: the actor and its normaliser, for ``agent fly`` / ``agent eval`` /
   :func:`agent.load_policy`;
 * ``curves.png`` and ``history.json``: return, time in band and losses per update;
+* ``events.out.tfevents.*``: the same figures as TensorBoard scalars, with the learning rate,
+  the actor's standard deviation, steps/s and MADDPG's per-agent figures
+  (:mod:`agent.tensorboard_log`; ``tensorboard --logdir runs/``), flushed every 10 s;
 * with ``--eval-every STEPS`` (the C172): ``best.pt``, the best of the deterministic policy's
   evaluations in S1 every STEPS steps, and ``evaluations.json``, every evaluation. The first
   evaluation that meets the seed task's criterion also applies the learner's
@@ -61,6 +64,7 @@ from agent.best_policy import (
 from agent.governor import GovernedVectorEnv
 from agent.plots import plot_training
 from agent.residual import ResidualVectorEnv
+from agent.tensorboard_log import TensorBoardLog
 from agent.trainer import (
     ALGORITHMS,
     Trainer,
@@ -305,6 +309,10 @@ def run(args: argparse.Namespace) -> int:
         stack.callback(token.undeclare)
         metrics = session.declare_publisher(keys.metrics)
         stack.callback(metrics.undeclare)
+        # A resumed run drops what an earlier try wrote after its last checkpoint.
+        purge_step = trainer.global_step + 1 if args.resume else None
+        tensorboard = TensorBoardLog(args.run_dir, purge_step)
+        stack.callback(tensorboard.close)
         stop = threading.Event()
         stack.callback(stop_on_signals(stop))
         checkpoint = args.run_dir / CHECKPOINT_NAME
@@ -333,6 +341,7 @@ def run(args: argparse.Namespace) -> int:
 
             def on_update(record: dict[str, Any]) -> None:
                 metrics.put(encode(metrics_message(args.name, trainer.algo, record)))
+                tensorboard(record)
                 progress.update(bar, completed=record["global_step"], figures=describe(record))
                 if record["update"] % args.checkpoint_every == 0:
                     trainer.save_checkpoint(checkpoint)

@@ -32,6 +32,7 @@ from skybridge.cli import main
 from skybridge.fly import Autopilot
 from skybridge.service import MODE_VARIABLE
 from tests.bus import free_endpoint, sigterm_once_written, wait_until
+from tests.events import tensorboard_scalars
 
 
 def skybridge(*args: str) -> list[str]:
@@ -196,6 +197,47 @@ def test_train_keeps_its_best_evaluated_policy_and_evaluating_changes_no_trainin
     assert resumed[:3] == evaluations
     assert resumed[3]["global_step"] == 128
     assert resumed[3]["best"] == all(score(resumed[3]) > score(e) for e in evaluations)
+
+
+def test_train_writes_every_figure_as_tensorboard_scalars_and_a_resume_rewrites_none_twice(
+    tmp_path, router_endpoint
+):
+    run_dir = tmp_path / "run"
+
+    def train(steps: int, *extra: str) -> None:
+        argv = ["agent", "train", "--sim", "c172", "--algo", "a2c", "--steps", str(steps)]
+        argv += ["--num-envs", "2", "--run-dir", str(run_dir), "--quiet", "--connect"]
+        assert main([*argv, router_endpoint, *extra]) == 0
+
+    train(640)  # episodes of 600 steps: the first end in the second half
+    halfway = run_dir / "halfway.pt"
+    halfway.write_bytes((run_dir / "checkpoint.pt").read_bytes())
+    train(1280, "--resume")
+    # As if the process died after step 1280 and its last checkpoint was at step 640.
+    (run_dir / "checkpoint.pt").write_bytes(halfway.read_bytes())
+    train(1280, "--resume")
+    history = json.loads((run_dir / "history.json").read_text())
+    scalars = tensorboard_scalars(run_dir)
+    steps = [record["global_step"] for record in history]
+    assert steps[-1] == 1280
+    figures = {
+        "rollout/mean_return": "mean_return",
+        "rollout/mean_length": "mean_length",
+        "rollout/in_band_pct": "in_band_pct",
+        "rollout/failures": "failures",
+        "train/learning_rate": "learning_rate",
+        "train/action_std": "action_std",
+        "time/steps_per_s": "steps_per_s",
+    }
+    figures |= {f"train/{name}": name for name in history[-1]["losses"]}
+    assert {"train/policy_loss", "train/value_loss", "train/entropy"} <= figures.keys()
+    for tag, key in figures.items():
+        logged = [(r["global_step"], r.get(key, r["losses"].get(key))) for r in history]
+        expected = [(step, value) for step, value in logged if value is not None]
+        assert [step for step, _ in scalars[tag]] == [step for step, _ in expected], tag
+        assert [v for _, v in scalars[tag]] == pytest.approx([v for _, v in expected], rel=1e-6)
+    assert len(scalars["rollout/mean_return"]) > 0
+    assert all(0.02 < std < 1.0 for _, std in scalars["train/action_std"])
 
 
 def test_train_refuses_evaluations_for_a_sim_without_s1(tmp_path, capsys):

@@ -26,6 +26,7 @@ from agent.save_util import load_file
 from sim import swarm
 from skybridge.cli import main
 from tests.bus import sigterm_once_written
+from tests.events import tensorboard_scalars
 
 POLICIES = Path(__file__).parents[1] / "agent" / "policies"
 FAST = {"num_envs": 10, "batch_size": 256, "learning_starts": 2000, "update_every": 10}
@@ -158,6 +159,33 @@ def test_train_command_checkpoints_on_sigterm_and_resumes(tmp_path, router_endpo
     )  # fmt: skip
     assert resumed.returncode == 0, resumed.stderr
     assert load_file(checkpoint, CHECKPOINT_FORMAT)["counters"][0] == step + 1000
+
+
+def test_train_command_writes_each_agents_figures_as_tensorboard_scalars(tmp_path):
+    fast = [f"--set={key}={value}" for key, value in FAST.items() if key != "num_envs"]
+    argv = ["agent", "train", "--algo", "maddpg", "--sim", "swarm:exp9", "--num-envs", "10"]
+    assert main([*argv, *fast, "--steps", "4000", "--run-dir", str(tmp_path), "--quiet"]) == 0
+    history = load_file(tmp_path / "checkpoint.pt", CHECKPOINT_FORMAT)["history"]
+    scalars = tensorboard_scalars(tmp_path)
+    assert [step for step, _ in scalars["rollout/mean_return"]] == [1000, 2000, 3000, 4000]
+    agents = sorted(history[-1]["agents"])
+    assert agents == ["agent_1", "agent_2", "agent_3"]
+    learned = [record for record in history if record["losses"]]  # after 2,000 transitions
+    assert len(learned) >= 2
+    for record in learned:
+        per_agent = record["agents"]
+        # The agents' returns add up to the team's; their losses average to the logged ones.
+        total = sum(per_agent[agent]["mean_return"] for agent in agents)
+        assert total == pytest.approx(record["mean_return"], rel=1e-9)
+        for loss in ("q_loss", "p_loss"):
+            mean = np.mean([per_agent[agent][loss] for agent in agents])
+            assert mean == pytest.approx(record["losses"][loss], rel=1e-5)
+    for agent in agents:
+        for name, records in (("mean_return", history), ("q_loss", learned), ("p_loss", learned)):
+            logged = [(r["global_step"], r["agents"][agent][name]) for r in records]
+            tagged = scalars[f"agents/{agent}/{name}"]
+            assert [s for s, _ in tagged] == [s for s, _ in logged]
+            assert [v for _, v in tagged] == pytest.approx([v for _, v in logged], rel=1e-6)
 
 
 @pytest.mark.parametrize(
