@@ -18,8 +18,8 @@ criterion (:mod:`agent.best_policy`: 0 crashes and >= 95 % in band over S1 seeds
 process, as ``bench/train_c172.py`` checks every learner; at the end it also flies
 ``--xpc-episodes`` seeded 300 s episodes back through XPC. Printed: steps per second, the
 simulated seconds per wall second against X-Plane's real time, and each check. The run's
-folder (``runs/xpc-sb3-seed<seed>-<time>``) holds the policies, a JSON of the figures and a PNG of the
-checks.
+folder (``runs/xpc-sb3-seed<seed>-<time>``) holds the policies, a JSON of the figures and a
+PNG of the checks.
 
     python bench/xpc_sb3.py --nasa-client PATH [--budget 400000] [--check-every 100000]
 """
