@@ -3,6 +3,9 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# Foxglove's own WebSocket client (npm), which the tests connect to `skybridge foxglove` with.
+NODE_CLIENT := $(VENV)/node
+NODE_STAMP := $(NODE_CLIENT)/.installed
 
 .PHONY: demo test lint format bench policy swarm-policies drone-policies clean
 
@@ -13,7 +16,7 @@ demo: $(STAMP)
 	$(BIN)/skybridge up --duration 240 --speed 4
 	$(BIN)/skybridge agent eval --policy agent/policies/c172.pt --episodes 5
 
-test: $(STAMP) lint
+test: $(STAMP) $(NODE_STAMP) lint
 	$(BIN)/python -m pytest
 
 lint: $(STAMP)
@@ -80,6 +83,11 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet torch==2.13.0
 	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $(STAMP)
+
+$(NODE_STAMP): $(STAMP)
+	npm install --silent --no-audit --no-fund --prefix $(NODE_CLIENT) \
+		@foxglove/ws-protocol@0.8.0 ws@8.18.3
+	touch $(NODE_STAMP)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis *.egg-info

@@ -18,11 +18,15 @@ costs a training loop.
    subscriber process that receives the same messages and does nothing with them, which
    splits what the bus costs (the bridge builds a ``State`` per aircraft and step, and sends
    them in one ``States`` message per step, once anyone subscribes) from what recording them
-   costs. Each round runs every variant once, in an order that rotates from round to round,
+   costs; and with the live Foxglove server (``skybridge foxglove`` in a process of its own)
+   serving one real Foxglove client (``tests/foxglove_client.js``, Foxglove's
+   ``@foxglove/ws-protocol`` on Node, which ``make test`` installs) subscribed to the bridge's
+   ``state`` channel and the first aircraft's derived ``location``. Each round runs every
+   variant once, in an order that rotates from round to round,
    and every variant trains ``--updates`` updates from the same point (weights, optimiser,
    random state, seeded resets of the envs), so all do the very same work and a difference
    between them is the variant's alone; the rotating order spreads any drift of the machine
-   over all three instead of charging it to the variant that always runs last. The bench
+   over all of them instead of charging it to the variant that always runs last. The bench
    checks that every slot ended with the same weights (recording changes nothing the trainer
    sees). Reported: every round's env steps per second (rollouts and updates together, the
    slot's first reset left out), the medians, and the median of the per-round ratios, so
@@ -38,6 +42,7 @@ import argparse
 import copy
 import json
 import os
+import socket
 import statistics
 import subprocess
 import sys
@@ -55,6 +60,7 @@ from hosts import start_bridge
 from agent.agent_sims import C172_OBSERVATION_BOUNDS, c172_progress
 from agent.trainer import Trainer, make_config
 from bridge.client import RemoteVectorEnv
+from bridge.health import alive_tokens
 from bridge.protocol import DEFAULT_PREFIX as PREFIX
 from bridge.session import open_session
 from recordings.inspect import inspect_recording
@@ -133,6 +139,42 @@ def null_subscriber(router: str, session: zenoh.Session) -> Iterator[None]:
         process.communicate("", timeout=30)
 
 
+@contextmanager
+def live_foxglove(router: str, session: zenoh.Session, out: Path) -> Iterator[None]:
+    """``skybridge foxglove`` and a Foxglove client subscribed to the bench bridge's state and
+    its first aircraft's location, for the block; the client's lines go to ``out``."""
+    port = free_port()
+    server = subprocess.Popen(
+        [sys.executable, "-m", "skybridge", "foxglove", "--port", str(port), "--connect", router],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    client = None
+    try:
+        if not alive_tokens(session, f"{PREFIX}/service/foxglove/foxglove", timeout=30.0):
+            raise RuntimeError("skybridge foxglove did not declare its token in 30 s")
+        topics = [f"{PREFIX}/c172/bench-rec/state", "foxglove/c172/bench-rec/0/location"]
+        with out.open("w") as lines:
+            client = subprocess.Popen(
+                ["node", str(FOXGLOVE_CLIENT), f"ws://127.0.0.1:{port}", "1e12", "3600", *topics],
+                stdout=lines,
+                env={**os.environ, "NODE_PATH": str(NODE_MODULES)},
+            )
+        time.sleep(0.5)  # connected: the server advertises channels as the bridge publishes
+        yield
+    finally:
+        for process in (client, server):
+            if process is not None:
+                process.terminate()
+                process.wait(timeout=30)
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
 def rate_run(router: str, rate: float, seconds: float, folder: Path) -> dict[str, float]:
     session = open_session(connect=[router])
     path = folder / f"rate-{int(rate)}.mcap"
@@ -170,7 +212,10 @@ def rate_run(router: str, rate: float, seconds: float, folder: Path) -> dict[str
     return result
 
 
-VARIANTS = ("without", "record", "null")
+VARIANTS = ("without", "record", "null", "foxglove")
+ROOT = Path(__file__).resolve().parents[1]
+FOXGLOVE_CLIENT = ROOT / "tests" / "foxglove_client.js"
+NODE_MODULES = ROOT / ".venv" / "node" / "node_modules"
 
 
 def train_rate(trainer: Trainer, updates: int) -> float:
@@ -185,11 +230,15 @@ def train_rate(trainer: Trainer, updates: int) -> float:
 @contextmanager
 def variant(name: str, router: str, session: zenoh.Session, path: Path) -> Iterator[Any]:
     """The block runs ``without`` anything more on the bus, with ``--record``'s recorder
-    (yields its :class:`~recordings.process.RecorderProcess`) or with a ``null`` subscriber."""
+    (yields its :class:`~recordings.process.RecorderProcess`), with a ``null`` subscriber or
+    with the live ``foxglove`` server and its client."""
     if name == "without":
         yield None
     elif name == "null":
         with null_subscriber(router, session):
+            yield None
+    elif name == "foxglove":
+        with live_foxglove(router, session, path.with_suffix(".jsonl")):
             yield None
     else:
         with recording_process(path, session, [f"--connect={router}"], PREFIX) as recorder:
@@ -213,9 +262,10 @@ def training_run(router: str, n: int, rounds: int, updates: int, folder: Path) -
     start = trainer.state_dict()
     rates: dict[str, list[float]] = {name: [] for name in VARIANTS}
     outcomes: set[tuple[float, ...]] = set()  # what each slot's training ended with
-    written = dropped = 0
+    written = dropped = served = 0
     for k in range(rounds):
-        for name in VARIANTS[k % 3 :] + VARIANTS[: k % 3]:
+        turn = k % len(VARIANTS)
+        for name in VARIANTS[turn:] + VARIANTS[:turn]:
             slot = Trainer.from_state(copy.deepcopy(start), envs, shaping=c172_progress)
             path = folder / f"record-{k}.mcap"
             with variant(name, router, envs.bus.session, path) as recorder:
@@ -224,11 +274,14 @@ def training_run(router: str, n: int, rounds: int, updates: int, folder: Path) -
                 summary = recorder.close()
                 written, dropped = written + summary.written, dropped + summary.dropped
                 summary.path.unlink()
+            if name == "foxglove":
+                client_lines = path.with_suffix(".jsonl").read_text().splitlines()
+                served += sum(line.startswith('{"message"') for line in client_lines)
             outcomes.add(tuple(p.sum().item() for p in slot.model.parameters()))
     envs.close()
     ratios = {
         name: [r / b for r, b in zip(rates[name], rates["without"], strict=True)]
-        for name in ("record", "null")
+        for name in VARIANTS[1:]
     }
     return {
         "rates": rates,
@@ -237,6 +290,7 @@ def training_run(router: str, n: int, rounds: int, updates: int, folder: Path) -
         "ratio": {name: statistics.median(r) for name, r in ratios.items()},
         "written": written,
         "dropped": dropped,
+        "served": served,
         "batch": trainer.config.batch_size,
         "identical": len(outcomes) == 1,
     }
@@ -282,17 +336,18 @@ def main() -> None:
         print(
             f"training: PPO (agent.trainer.Trainer) on a lockstep RemoteVectorEnv of "
             f"{args.envs} C172s, bridge in another process, torch on 1 thread; "
-            f"{args.rounds} rounds x 3 variants (order rotating) x {args.updates} updates x "
-            f"{t['batch']} env steps, each from the same start"
+            f"{args.rounds} rounds x {len(VARIANTS)} variants (order rotating) x "
+            f"{args.updates} updates x {t['batch']} env steps, each from the same start"
         )
         same = "the same" if t["identical"] else "DIFFERENT"
         print(f"  every variant's training ended with {same} weights")
-        print("  per round, env-steps/s: without | --record (ratio) | null subscriber (ratio)")
-        for k, (base, rec, null) in enumerate(zip(*t["rates"].values(), strict=True)):
-            print(
-                f"    round {k + 1:>2}: {base:>9.0f} {rec:>9.0f} ({rec / base:.3f})"
-                f" {null:>9.0f} ({null / base:.3f})"
-            )
+        print(
+            "  per round, env-steps/s: without | --record (ratio) | null subscriber (ratio) | "
+            "foxglove (ratio)"
+        )
+        for k, (base, *others) in enumerate(zip(*t["rates"].values(), strict=True)):
+            shown = " ".join(f"{rate:>9.0f} ({rate / base:.3f})" for rate in others)
+            print(f"    round {k + 1:>2}: {base:>9.0f} {shown}")
         print(f"  without a recorder : {t['median']['without']:>9.0f} env-steps/s (median)")
         print(
             f"  with --record      : {t['median']['record']:>9.0f} env-steps/s (median), recorded "
@@ -302,8 +357,13 @@ def main() -> None:
             f"  a null subscriber  : {t['median']['null']:>9.0f} env-steps/s (median): the "
             "messages sent, none recorded"
         )
+        print(
+            f"  live foxglove      : {t['median']['foxglove']:>9.0f} env-steps/s (median), "
+            f"{t['served']} messages reached the Foxglove client in all"
+        )
         print(f"  ratio with / without: {t['ratio']['record']:.3f} (median of the rounds' ratios)")
         print(f"  ratio null / without: {t['ratio']['null']:.3f}")
+        print(f"  ratio foxglove / without: {t['ratio']['foxglove']:.3f}")
 
 
 if __name__ == "__main__":

@@ -29,7 +29,8 @@ and for an agent named ``A`` (the trainer or the autopilot service)::
     <prefix>/agent/A/status       publication: what the autopilot is doing (a few times a second)
     <prefix>/agent/A/metrics      publication: training figures after every update
 
-and for a service of kind ``K`` named ``N`` (the recorder, the MAVLink and XPC adapters)::
+and for a service of kind ``K`` named ``N`` (the recorder, the MAVLink and XPC adapters, the
+live Foxglove server)::
 
     <prefix>/service/K/N          liveliness token of the service, while it runs
 
@@ -77,7 +78,7 @@ BRIDGE_VERBS = (*QUERY_VERBS, "info", "agents")
 _CHUNK = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 # Key chunks right under the prefix that hold other keys than a sim's.
 RESERVED_SIM_NAMES = ("agent", "service")
-SERVICE_KINDS = ("recorder", "mavlink", "xpc")
+SERVICE_KINDS = ("recorder", "mavlink", "xpc", "foxglove")
 
 
 class Message(Struct, forbid_unknown_fields=True):

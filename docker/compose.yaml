@@ -1,6 +1,6 @@
 # The Skybridge stack: a zenohd router with authentication, the C172, drone and swarm bridges,
-# the agent (flying the shipped policy, or training), the recorder, and the MAVLink and XPC
-# adapters. docs/stack.md tells how to run it; tests/test_compose.py checks this file against
+# the agent (flying the shipped policy, or training), the recorder, the MAVLink and XPC
+# adapters and the live Foxglove server. docs/stack.md tells how to run it; tests/test_compose.py checks this file against
 # the Compose specification and runs every service's command as a local process.
 #
 # Every service but the router runs exactly a local `skybridge ...` command line (the image's
@@ -19,6 +19,7 @@
 #   SKYBRIDGE_ZENOH_PORT   host port of the router, on 127.0.0.1          (7447)
 #   SKYBRIDGE_MAVLINK_PORT host port of the MAVLink adapter, UDP          (14550)
 #   SKYBRIDGE_XPC_PORT     host port of the XPC adapter, UDP, 127.0.0.1   (49009)
+#   SKYBRIDGE_FOXGLOVE_PORT host port of the live Foxglove server, 127.0.0.1 (8765)
 #   SKYBRIDGE_UID/GID      uid and gid the image's user gets at build     (1000)
 name: skybridge
 
@@ -343,6 +344,43 @@ services:
         - --connect
         - tcp/router:7447
 
+  # The bus live in Foxglove (Open connection > Foxglove WebSocket > ws://localhost:8765): every
+  # bus channel and the derived Map / 3D / Log channels, read only (the foxglove identity). The
+  # WebSocket has no authentication: the port is published on the host's loopback only.
+  foxglove:
+    <<: *skybridge
+    command:
+      - skybridge
+      - foxglove
+      - --host
+      - 0.0.0.0
+      - --port
+      - "8765"
+      - --zenoh-config
+      - /etc/skybridge/zenoh/foxglove.json5
+      - --connect
+      - tcp/router:7447
+    secrets:
+      - source: zenoh-foxglove
+        target: /etc/skybridge/zenoh/foxglove.json5
+    ports:
+      - "127.0.0.1:${SKYBRIDGE_FOXGLOVE_PORT:-8765}:8765/tcp"
+    depends_on: *after-router
+    healthcheck:
+      <<: *health-timing
+      test:
+        - CMD
+        - skybridge
+        - health
+        - --token
+        - skybridge/service/foxglove/foxglove
+        - --timeout
+        - "5"
+        - --zenoh-config
+        - /etc/skybridge/zenoh/foxglove.json5
+        - --connect
+        - tcp/router:7447
+
 # Each client container gets only its own identity's config (with its password).
 secrets:
   zenoh-bridge-c172:
@@ -359,5 +397,7 @@ secrets:
     file: ${SKYBRIDGE_ZENOH_DIR:-./zenoh}/mavlink.json5
   zenoh-xpc:
     file: ${SKYBRIDGE_ZENOH_DIR:-./zenoh}/xpc.json5
+  zenoh-foxglove:
+    file: ${SKYBRIDGE_ZENOH_DIR:-./zenoh}/foxglove.json5
   mavlink-signing-key:
     file: ${SKYBRIDGE_MAVLINK_KEY:-./secrets/mavlink-signing.key}

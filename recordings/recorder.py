@@ -51,7 +51,6 @@ from pathlib import Path
 from typing import Any
 
 import mcap
-import msgspec
 import zenoh
 from mcap.writer import CompressionType, Writer
 
@@ -63,17 +62,7 @@ from bridge.protocol import (
     decode,
 )
 from recordings import foxglove
-from recordings.channels import (
-    BUS,
-    DERIVED,
-    MESSAGE_ENCODING,
-    SCHEMA_ENCODING,
-    SOURCE,
-    message_type,
-    protocol_schema,
-    schema_bytes,
-    schema_name,
-)
+from recordings.channels import SCHEMA_ENCODING, ChannelInfo, bus_channel, derived_channel
 
 log = logging.getLogger(__name__)
 LIBRARY = f"skybridge-recorder/{PROTOCOL_VERSION} mcap-python/{mcap.__version__}"
@@ -177,11 +166,7 @@ def parse_stop_line(text: str) -> tuple[int, int, int, int] | None:
 
 @dataclass
 class _Channel:
-    topic: str
-    message_encoding: str
-    schema: str  # schema name, "" for schemaless
-    metadata: dict[str, str]
-    type: Any = None  # protocol message type of a raw channel
+    info: ChannelInfo
     sequence: int = 0
 
 
@@ -221,7 +206,6 @@ class Recorder:
         self._subscribers: list[Any] = []
         self._thread: threading.Thread | None = None
         self._channels: dict[str, _Channel] = {}
-        self._schemas: dict[str, bytes] = {}
         self._deriver = foxglove.Deriver(
             hz=self.config.foxglove_hz, budget_hz=self.config.foxglove_budget_hz
         )
@@ -382,11 +366,11 @@ class Recorder:
         failure to write the file stops the recorder."""
         channel = self._channels.get(key)
         if channel is None:
-            channel = self._channels[key] = self._bus_channel(key, payload)
+            channel = self._channels[key] = _Channel(bus_channel(key, payload))
         message = None
-        if channel.type is not None:
+        if channel.info.type is not None:
             try:
-                message = decode(payload, channel.type)
+                message = decode(payload, channel.info.type)
             except ProtocolError as exc:
                 self._refuse(key, exc)
         publish_time = getattr(message, "stamp_ns", log_time)
@@ -431,50 +415,31 @@ class Recorder:
         file = self._file
         if file is None:  # rotated: the next file starts with its first message
             file = self._open_file()
-        channel_id = file.channels.get(channel.topic)
+        channel_id = file.channels.get(channel.info.topic)
         if channel_id is None:
             channel_id = self._register(file, channel)
         file.writer.add_message(channel_id, log_time, data, publish_time, channel.sequence)
         channel.sequence = (channel.sequence + 1) & _SEQUENCE_MASK
 
     def _register(self, file: _File, channel: _Channel) -> int:
-        schema_id = 0
-        if channel.schema:
-            schema_id = file.schemas.get(channel.schema, 0)
+        info, schema_id = channel.info, 0
+        if info.schema_name:
+            schema_id = file.schemas.get(info.schema_name, 0)
             if not schema_id:
                 schema_id = file.writer.register_schema(
-                    channel.schema, SCHEMA_ENCODING, self._schemas[channel.schema]
+                    info.schema_name, SCHEMA_ENCODING, info.schema
                 )
-                file.schemas[channel.schema] = schema_id
+                file.schemas[info.schema_name] = schema_id
         channel_id = file.writer.register_channel(
-            channel.topic, channel.message_encoding, schema_id, channel.metadata
+            info.topic, info.message_encoding, schema_id, info.metadata
         )
-        file.channels[channel.topic] = channel_id
+        file.channels[info.topic] = channel_id
         return channel_id
-
-    def _bus_channel(self, key: str, payload: bytes) -> _Channel:
-        mtype = message_type(key)
-        metadata = {SOURCE: BUS, "key": key}
-        if mtype is None:
-            try:
-                msgspec.json.decode(payload)
-                encoding = MESSAGE_ENCODING
-            except (msgspec.DecodeError, RecursionError):
-                encoding = "application/octet-stream"
-            metadata["schema"] = "unknown"
-            return _Channel(key, encoding, "", metadata)
-        name = schema_name(mtype)
-        self._schemas.setdefault(name, protocol_schema(mtype))
-        metadata["schema"] = mtype.__name__
-        return _Channel(key, MESSAGE_ENCODING, name, metadata, mtype)
 
     def _derived_channel(self, item: foxglove.Derived) -> _Channel:
         channel = self._channels.get(item.topic)
         if channel is None:
-            name = foxglove.schema_name(item.type)
-            self._schemas.setdefault(name, schema_bytes(foxglove.schema_of(item.type)))
-            channel = _Channel(item.topic, MESSAGE_ENCODING, name, {SOURCE: DERIVED})
-            self._channels[item.topic] = channel
+            channel = self._channels[item.topic] = _Channel(derived_channel(item))
         return channel
 
     # -- files ----------------------------------------------------------------------------------

@@ -16,6 +16,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "agent": ("skybridge.agent", "register"),
     "bridge": ("skybridge.bridge", "register"),
+    "foxglove": ("skybridge.live", "register"),
     "health": ("skybridge.health", "register"),
     "inspect": ("skybridge.recordings", "register_inspect"),
     "mavlink": ("skybridge.mavlink", "register"),

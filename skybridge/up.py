@@ -2,12 +2,13 @@
 
 In this process, in start order: a Zenoh router on ``--router`` (if the endpoint is taken,
 the router there is joined instead), a lockstep C172 bridge, the MCAP recorder (every bus
-message into ``DIR/flight.mcap``), the MAVLink adapter (every aircraft as a MAVLink 2 vehicle
-on ``--mavlink-out``, where QGroundControl listens), the X-Plane Connect adapter (UDP
-``--xpc-port``), and the autopilot: the shipped policy flying the scripted mission
-(``skybridge/mission.py``: a 90 deg turn at 30 s, a 300 ft climb at 80 s, back to the start's
-heading and altitude at 160 s), each target put on its bus key as a ground station would. A
-live table shows every service and what it has done.
+message into ``DIR/flight.mcap``), with ``--foxglove`` the live Foxglove server (the bus on
+``ws://127.0.0.1:8765``, as ``skybridge foxglove`` serves it), the MAVLink adapter (every
+aircraft as a MAVLink 2 vehicle on ``--mavlink-out``, where QGroundControl listens), the X-Plane
+Connect adapter (UDP ``--xpc-port``), and the autopilot: the shipped policy flying the
+scripted mission (``skybridge/mission.py``: a 90 deg turn at 30 s, a 300 ft climb at 80 s, back
+to the start's heading and altitude at 160 s), each target put on its bus key as a ground
+station would. A live table shows every service and what it has done.
 
 Pace: ``--speed`` is the multiple of real time the autopilot steps at; the default, 1, is
 real time, what a ground station watching expects; 0 steps as fast as the bridge answers.
@@ -45,6 +46,8 @@ from bridge.mavlink import DEFAULT_OUT, MavlinkAdapter
 from bridge.options import stop_on_signals
 from bridge.protocol import DEFAULT_ROUTER_ENDPOINT
 from bridge.xpc import DEFAULT_PORT, XpcServer
+from recordings.live import DEFAULT_PORT as LIVE_PORT
+from recordings.live import LiveConfig, LiveServer
 from recordings.recorder import recording
 from skybridge.console import error
 from skybridge.fly import Autopilot
@@ -74,16 +77,17 @@ class ServiceRow:
 
 
 class StatusBoard:
-    """The live status table, one row per service of :data:`SERVICES`.
+    """The live status table, one row per service of ``services`` (:data:`SERVICES`, and the
+    live Foxglove server's with ``--foxglove``).
 
     ``service(name)`` is entered before the service starts and left after it has stopped, so
     an :class:`contextlib.ExitStack` that enters them in start order stops them in reverse
     and the board prints each stop as it happens.
     """
 
-    def __init__(self, title: str, console: Console) -> None:
+    def __init__(self, title: str, console: Console, services: tuple[str, ...]) -> None:
         self.title, self.console = title, console
-        self.rows = {name: ServiceRow(name) for name in SERVICES}
+        self.rows = {name: ServiceRow(name) for name in services}
         self.done = threading.Event()  # a service thread ended: the mission, or a failure
         self._lock = threading.Lock()  # no figure is read while a service starts stopping
 
@@ -223,6 +227,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="127.0.0.1",
         help="address the XPC adapter listens on (default 127.0.0.1; 0.0.0.0 serves other hosts)",
     )
+    parser.add_argument(
+        "--foxglove",
+        action="store_true",
+        help="add the live Foxglove server (skybridge foxglove) to the stack",
+    )
+    parser.add_argument(
+        "--foxglove-port",
+        type=int,
+        default=LIVE_PORT,
+        metavar="PORT",
+        help=f"WebSocket port of the live Foxglove server (default {LIVE_PORT})",
+    )
+    parser.add_argument(
+        "--foxglove-host",
+        default="127.0.0.1",
+        help="address the live Foxglove server listens on (default 127.0.0.1)",
+    )
     parser.set_defaults(handler=run)
 
 
@@ -232,8 +253,9 @@ def check_arguments(args: argparse.Namespace) -> str | None:
         return f"--duration must be > 0 simulated seconds, got {args.duration}"
     if not (math.isfinite(args.speed) and args.speed >= 0):
         return f"--speed must be >= 0 (0: as fast as possible), got {args.speed}"
-    if not 0 <= args.xpc_port <= 65535:
-        return f"--xpc-port must be 0..65535, got {args.xpc_port}"
+    for option, port in (("--xpc-port", args.xpc_port), ("--foxglove-port", args.foxglove_port)):
+        if not 0 <= port <= 65535:
+            return f"{option} must be 0..65535, got {port}"
     return None
 
 
@@ -248,7 +270,8 @@ def run(args: argparse.Namespace) -> int:
         return error(errors, exc)
     out = args.out or Path("runs") / time.strftime("up-%Y%m%d-%H%M%S")
     pace = "as fast as possible" if args.speed == 0 else f"{args.speed:g}x real time"
-    board = StatusBoard(f"skybridge up: {policy.name} flies the mission, {pace}", console)
+    title = f"skybridge up: {policy.name} flies the mission, {pace}"
+    board = StatusBoard(title, console, SERVICES + (("foxglove",) if args.foxglove else ()))
     signalled = threading.Event()
     restore_signals = stop_on_signals(signalled)  # from here on Ctrl-C stops in order
     started = time.monotonic()
@@ -305,6 +328,26 @@ def start_services(
         return f"{recorder.stats().written} messages, {size / 1e6:.2f} MB in {recorder.path}"
 
     board.started(stack, row, recorded)
+
+    if args.foxglove:
+        config = LiveConfig(host=args.foxglove_host, port=args.foxglove_port)
+        row, foxglove = start(
+            stack,
+            board,
+            "foxglove",
+            lambda: contextlib.closing(LiveServer(session, config)),
+            OSError,
+        )
+        board.started_thread(
+            stack,
+            row,
+            lambda: (
+                f"{foxglove.counts['messages']} messages, {foxglove.counts['derived']} derived, "
+                f"to {foxglove.clients} clients on {foxglove.url}"
+            ),
+            foxglove.serve,
+            foxglove.stop,
+        )
 
     row, mavlink = start(
         stack,

@@ -47,11 +47,12 @@ from tests.compose import (
     load_compose,
     start_waves,
 )
+from tests.foxglove_ws import foxglove_client, free_port, read_client
 
 DOCKERFILE = REPO / "docker" / "Dockerfile"
 MAKEFILE = REPO / "Makefile"
 ROUTER = "router"
-SERVICE_KINDS = {"record": "recorder", "mavlink": "mavlink", "xpc": "xpc"}
+SERVICE_KINDS = {"record": "recorder", "mavlink": "mavlink", "xpc": "xpc", "foxglove": "foxglove"}
 # `skybridge record` finishes its file 0.2 s after SIGTERM (194 000 messages, 58 MB):
 # the recorder's grace period leaves a wide margin.
 RECORDER_GRACE_S = 30.0
@@ -221,6 +222,7 @@ def test_each_service_runs_as_its_own_zenoh_identity_with_its_file_mounted(model
         "recorder": "recorder",
         "mavlink": "mavlink",
         "xpc": "xpc",
+        "foxglove": "foxglove",
     }
 
 
@@ -234,6 +236,9 @@ def test_mavlink_is_signed_and_the_adapters_ports_are_published(model):
     xpc = parse(services["xpc"]["command"])
     assert (xpc.host, xpc.port) == ("0.0.0.0", 49009)
     assert services["xpc"]["ports"] == ["127.0.0.1:49009:49009/udp"]  # no authentication
+    foxglove = parse(services["foxglove"]["command"])
+    assert (foxglove.host, foxglove.port) == ("0.0.0.0", 8765)
+    assert services["foxglove"]["ports"] == ["127.0.0.1:8765:8765/tcp"]  # no authentication
     assert services[ROUTER]["ports"] == ["127.0.0.1:7447:7447/tcp"]
 
 
@@ -398,8 +403,9 @@ def test_every_compose_service_runs_locally_end_to_end(tmp_path):
     if "SKYBRIDGE_ZENOH_DIR" in os.environ:
         env["SKYBRIDGE_ZENOH_DIR"] = os.environ["SKYBRIDGE_ZENOH_DIR"]
     model = load_compose(env)
-    mavlink_port, xpc_port = free_udp_port(), free_udp_port()
-    stack = LocalStack(model, free_endpoint(), {14550: mavlink_port, 49009: xpc_port})
+    mavlink_port, xpc_port, foxglove_port = free_udp_port(), free_udp_port(), free_port()
+    ports = {14550: mavlink_port, 49009: xpc_port, 8765: foxglove_port}
+    stack = LocalStack(model, free_endpoint(), ports)
     for name in model["services"]:
         for target, source in stack.mounts(name).items():
             assert source.exists(), f"{name}: {source}, mounted at {target}, is missing"
@@ -421,6 +427,11 @@ def test_every_compose_service_runs_locally_end_to_end(tmp_path):
         assert -90 < lat < 90
         assert -180 < lon < 180
         assert 100 < alt_m < 6000
+        # Foxglove, live: c172/0's track and the autopilot's status.
+        location, status = "foxglove/c172/c172/0/location", "skybridge/agent/agent/status"
+        url = f"ws://127.0.0.1:{foxglove_port}"
+        _, messages = read_client(foxglove_client(url, 3, 20, location, status))
+        assert {m["topic"] for m in messages} == {location, status}
         time.sleep(max(0.0, flying_since + FLIGHT_S - time.monotonic()))
         processes.check_alive()
 

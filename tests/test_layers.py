@@ -17,13 +17,16 @@ ROOT = Path(__file__).resolve().parents[1]
 # Each package's layer: a module may import its own package and those of lower layers only.
 LAYERS: dict[str, int] = {"sim": 0, "bridge": 1, "agent": 2, "recordings": 2, "skybridge": 3}
 HEAVY = ("jsbsim", "pettingzoo", "torch")
-# The containers' healthcheck, the adapters and the router: bus-only processes.
+# The containers' healthcheck, the adapters, the live Foxglove server and the router: bus-only
+# processes.
 BUS_ONLY = (
     "skybridge.health",
     "skybridge.router",
     "skybridge.mavlink",
     "skybridge.monitor",
     "skybridge.xpc",
+    "skybridge.live",
+    "recordings.live",
     "bridge.health",
     "bridge.mavlink",
     "bridge.xpc",

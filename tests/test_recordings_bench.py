@@ -42,3 +42,8 @@ def test_recorder_bench_reports_rates_drops_and_the_training_ratio():
     assert recorded is not None, result.stdout
     assert int(recorded[1]) > 0
     assert int(recorded[2]) == 0
+    # the live Foxglove server's real client received the round's messages
+    assert re.search(r"ratio foxglove / without: \d\.\d{3}", result.stdout), result.stdout
+    served = re.search(r"(\d+) messages reached the Foxglove client in all", result.stdout)
+    assert served is not None, result.stdout
+    assert int(served[1]) > 0

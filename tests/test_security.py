@@ -43,7 +43,7 @@ from tests.bus import free_endpoint, stop, subscribe_states, wait_until
 
 REPOSITORY = Path(__file__).resolve().parent.parent
 ZENOH_CONFIGS = REPOSITORY / "docker" / "zenoh"
-READ_ONLY = ("recorder", "monitor")
+READ_ONLY = ("recorder", "foxglove", "monitor")
 DENIED_QUERY_TIMEOUT_S = 1.0
 TARGET_KEY = "skybridge/agent/pilot/target"
 

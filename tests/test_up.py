@@ -25,13 +25,16 @@ from recordings.reader import iter_messages, open_recording
 from sim.units import M_PER_FT
 from skybridge.cli import main
 from tests.bus import free_endpoint, stop
+from tests.foxglove_ws import foxglove_client, free_port, read_client
 
 SKYBRIDGE = Path(sys.executable).with_name("skybridge")
 STOP_ORDER = ("autopilot", "xpc", "mavlink", "recorder", "bridge", "router")
 STATE_KEY = "skybridge/c172/embedded/state"  # one States per step, of the one aircraft
 EVENT_KEY = "skybridge/c172/embedded/0/event"
 STATUS_KEY = "skybridge/agent/mission/status"
+LOCATION_TOPIC = "foxglove/c172/embedded/0/location"
 GETP = b"GETP\x00\x00"  # aircraft 0's position
+LAYOUT = Path(__file__).parents[1] / "docs" / "foxglove-layout.json"
 
 
 def free_udp_port() -> int:
@@ -118,6 +121,25 @@ def check_ground_station_and_xpc(clients: Clients) -> None:
     assert len(positions) > 10
 
 
+def flight_paths(layout: dict) -> list[str]:
+    """The topics and message paths of a layout's flight tab (the first)."""
+    found: list[str] = []
+
+    def walk(node: object) -> None:
+        if isinstance(node, dict):
+            found.extend(
+                node[key] for key in ("value", "followTopic", "topicToRender") if key in node
+            )
+            for child in node.values():
+                walk(child)
+        elif isinstance(node, list):
+            for child in node:
+                walk(child)
+
+    walk(layout["content"]["tabs"][0])
+    return found
+
+
 def recorded(path: Path, topic: str) -> list[dict]:
     with open_recording(path) as reader:
         return [json.loads(m.data) for _, _, m in iter_messages(reader, [topic])]
@@ -125,21 +147,40 @@ def recorded(path: Path, topic: str) -> list[dict]:
 
 def test_up_runs_the_stack_flies_the_mission_and_stops_by_itself(tmp_path):
     # 170 simulated seconds (every waypoint) at 40x: at least 4.25 s of wall clock to talk in.
-    with skybridge_up(tmp_path, "--duration", "170", "--speed", "40") as (process, clients):
+    port = free_port()
+    foxglove = None  # Foxglove's client, once the MAVLink adapter (started after it) is heard
+    flight = ("--duration", "170", "--speed", "40", "--foxglove", "--foxglove-port", str(port))
+    with skybridge_up(tmp_path, *flight) as (process, clients):
         deadline = time.monotonic() + 60
         while process.poll() is None and time.monotonic() < deadline:
             clients.poll()
+            if foxglove is None and "HEARTBEAT" in clients.received:
+                url = f"ws://127.0.0.1:{port}"
+                foxglove = foxglove_client(url, 5, 30, STATE_KEY, LOCATION_TOPIC, STATUS_KEY)
             time.sleep(0.05)
         output, errors = process.communicate(timeout=10)
     assert process.returncode == 0, errors
     check_ground_station_and_xpc(clients)
+    # The live Foxglove server served the flight: the aircraft, its track and the autopilot.
+    channels, messages = read_client(foxglove)
+    assert {m["topic"] for m in messages} == {STATE_KEY, LOCATION_TOPIC, STATUS_KEY}
+    # docs/foxglove-layout.json names only what the stack serves: its flight tab's topics are
+    # advertised, and the telemetry it plots is in the aircraft's state.
+    telemetry = json.loads(next(m["text"] for m in messages if m["topic"] == STATE_KEY))
+    fields = telemetry["states"][0]["telemetry"]
+    for path in flight_paths(json.loads(LAYOUT.read_text())):
+        topic, _, field = path.partition(".")
+        assert topic in channels, path
+        if field:
+            assert field.rsplit(".", 1)[-1] in fields, path
 
     assert "stopping everything in order (end of flight)" in output
-    assert stop_lines(output) == list(STOP_ORDER)
+    stop_order = ("autopilot", "xpc", "mavlink", "foxglove", "recorder", "bridge", "router")
+    assert stop_lines(output) == list(stop_order)
     table = output[
         output.index("skybridge up: c172-residual-ppo flies the mission, 40x real time") :
     ]
-    for service in STOP_ORDER:
+    for service in stop_order:
         assert re.search(rf"^│ {service} +│ stopped", table, flags=re.MULTILINE), service
     (run,) = tmp_path.glob("runs/up-*")  # the default output folder
     printed = " ".join(output.split())  # rich wraps long lines

@@ -1,0 +1,185 @@
+"""``skybridge foxglove`` (recordings.live) against Foxglove's own WebSocket client
+(tests/foxglove_ws.py): the raw and derived channels a recording has, live, within a second of
+the bus."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+import threading
+import time
+
+import msgspec
+import numpy as np
+import pytest
+
+from bridge.client import RemoteEnv
+from bridge.health import alive_tokens
+from bridge.protocol import AgentKeys, States, TrainingMetrics, decode
+from bridge.session import open_session
+from recordings.channels import foxglove_schema, protocol_schema
+from recordings.foxglove import LocationFix
+from recordings.live import LiveConfig, LiveServer
+from skybridge.cli import build_parser
+from tests.bus import served, wait_until
+from tests.foxglove_ws import ROOT, foxglove_client, free_port, read_client
+
+
+def skybridge(*args: str) -> list[str]:
+    return [sys.executable, "-m", "skybridge", *args]
+
+
+def fly(env: RemoteEnv, until: threading.Event) -> None:
+    """Step the bridged aircraft about 50 times a second until ``until`` is set."""
+    env.reset(seed=0)
+    while not until.wait(0.02):
+        env.step(np.zeros(env.action_space.shape, np.float32))
+
+
+def test_foxglove_client_gets_raw_and_derived_channels_matching_the_bus_within_a_second(
+    router_endpoint, hosted
+):
+    hosted("live", 1)
+    port = free_port()
+    server = subprocess.Popen(
+        skybridge("foxglove", "--port", str(port), "--connect", router_endpoint),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    session = open_session(connect=[router_endpoint])
+    on_bus: dict[int, bytes] = {}  # stamp_ns -> the States payload as the bus carried it
+    state_key = "skybridge/c172/live/state"
+    subscriber = session.declare_subscriber(
+        state_key, lambda s: on_bus.setdefault(decode(s.payload.to_bytes(), States).stamp_ns,
+                                               s.payload.to_bytes())
+    )  # fmt: skip
+    stop_flying = threading.Event()
+    env = RemoteEnv("c172", "live", connect=[router_endpoint])
+    flying = threading.Thread(target=fly, args=(env, stop_flying))
+    try:
+        assert alive_tokens(session, "skybridge/service/foxglove/foxglove", timeout=20.0)
+        location = "foxglove/c172/live/0/location"
+        client = foxglove_client(f"ws://127.0.0.1:{port}", 20, 30, state_key, location)
+        flying.start()
+        channels, messages = read_client(client)
+    finally:
+        stop_flying.set()
+        if flying.is_alive():
+            flying.join(10)
+        env.close()
+        subscriber.undeclare()
+        server.terminate()
+        output = server.communicate(timeout=20)[0]
+        session.close()
+    assert server.returncode == 0, output
+    assert re.search(r"foxglove: \d+ messages, \d+ derived", output)  # its counts at the end
+    # The channels a recording has: the protocol's schema on the raw one, Foxglove's on the
+    # derived one.
+    assert channels[state_key]["schemaName"] == "skybridge.States"
+    assert channels[state_key]["schema"].encode() == protocol_schema(States)
+    assert channels[location]["schemaName"] == "foxglove.LocationFix"
+    assert channels[location]["schema"].encode() == foxglove_schema(LocationFix)
+    assert {"encoding": "json", "schemaEncoding": "jsonschema"}.items() <= channels[
+        location
+    ].items()
+    raw = [m for m in messages if m["topic"] == state_key]
+    fixes = [m for m in messages if m["topic"] == location]
+    assert len(raw) >= 20
+    assert len(fixes) >= 20
+    for message in raw:  # byte for byte what the bus carried, within a second of its stamp
+        states = decode(message["text"].encode(), States)
+        assert on_bus[states.stamp_ns] == message["text"].encode()
+        assert -1 < message["received_ms"] - states.stamp_ns / 1e6 < 1000  # (Date.now(): ms)
+    published = {
+        s.stamp_ns: s.telemetry
+        for payload in on_bus.values()
+        for s in decode(payload, States).states
+    }
+    for message in fixes:  # each fix is the position of the state it was derived from
+        fix = msgspec.json.decode(message["text"], type=LocationFix)
+        telemetry = published[fix.timestamp.sec * 1_000_000_000 + fix.timestamp.nsec]
+        assert fix.latitude == telemetry["latitude_deg"]
+        assert fix.longitude == telemetry["longitude_deg"]
+        assert (
+            0 <= message["received_ms"] - fix.timestamp.sec * 1e3 - fix.timestamp.nsec / 1e6 < 1000
+        )
+
+
+def test_a_payload_that_fails_its_schema_goes_out_as_it_came_and_serving_goes_on(
+    router_endpoint,
+):
+    session = open_session(connect=[router_endpoint])
+    live = LiveServer(session, LiveConfig(port=0, prefix="livebad"))
+    try:
+        with served(live, live.serve):
+            key = "livebad/c172/b/state"
+            good = States(bridge="b", stamp_ns=time.time_ns(), states=[])
+            for payload in (b'{"bridge": 3}', b"\xff not json", msgspec.json.encode(good)):
+                session.put(key, payload)
+            assert wait_until(lambda: live.counts["messages"] == 3, timeout=10.0)
+            assert live.counts["invalid"] == 2
+            session.put("livebad/other/key", b"\x00\x01")  # outside the layout: schemaless
+            assert wait_until(lambda: live.counts["messages"] == 4, timeout=10.0)
+            assert live.counts["dropped"] == 0
+    finally:
+        session.close()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--port", "70000"], "port must be 0..65535"),
+        (["--prefix", "a*"], "prefix part 'a*' must be"),
+    ],
+)
+def test_foxglove_command_rejects_bad_input_with_a_clear_error(args, message):
+    result = subprocess.run(
+        skybridge("foxglove", *args),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 2
+    assert message in result.stderr
+
+
+def test_foxglove_command_refuses_a_port_in_use(router_endpoint):
+    session = open_session(connect=[router_endpoint])
+    live = LiveServer(session, LiveConfig(port=0))
+    try:
+        result = subprocess.run(
+            skybridge("foxglove", "--port", str(live.port), "--connect", router_endpoint),
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    finally:
+        live.close()
+        session.close()
+    assert result.returncode == 2
+    assert "Address already in use" in " ".join(result.stderr.split())
+
+
+def test_the_documented_layout_is_what_the_command_writes_and_plots_real_training_figures(
+    tmp_path,
+):
+    written = tmp_path / "layout.json"
+    result = subprocess.run(
+        skybridge("foxglove", "--layout", str(written)), capture_output=True, text=True, timeout=60
+    )
+    assert result.returncode == 0, result.stderr
+    assert written.read_text() == (ROOT / "docs" / "foxglove-layout.json").read_text()
+    # The training tab plots the metrics of `agent train`'s default agent, fields they carry.
+    trainer = build_parser("agent").parse_args(["agent", "train"]).name
+    (training,) = [
+        t for t in json.loads(written.read_text())["content"]["tabs"] if t["title"] == "training"
+    ]
+    paths = [series["value"] for series in training["content"]["config"]["paths"]]
+    assert paths
+    for path in paths:
+        topic, field = path.split(".")
+        assert topic == AgentKeys(trainer).metrics
+        assert field in TrainingMetrics.__struct_fields__
