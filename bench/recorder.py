@@ -19,9 +19,10 @@ costs a training loop.
    splits what the bus costs (the bridge builds a ``State`` per aircraft and step, and sends
    them in one ``States`` message per step, once anyone subscribes) from what recording them
    costs; and with the live Foxglove server (``skybridge foxglove`` in a process of its own)
-   serving one real Foxglove client (``tests/foxglove_client.js``, Foxglove's
+   serving one real Foxglove client (``tests/foxglove_client.js --count-only``, Foxglove's
    ``@foxglove/ws-protocol`` on Node, which ``make test`` installs) subscribed to the bridge's
-   ``state`` channel and the first aircraft's derived ``location``. Each round runs every
+   ``state`` channel and the first aircraft's derived ``location``; the CPU seconds the server
+   and the client used are reported beside. Each round runs every
    variant once, in an order that rotates from round to round,
    and every variant trains ``--updates`` updates from the same point (weights, optimiser,
    random state, seeded resets of the envs), so all do the very same work and a difference
@@ -42,6 +43,7 @@ import argparse
 import copy
 import json
 import os
+import resource
 import socket
 import statistics
 import subprocess
@@ -140,9 +142,10 @@ def null_subscriber(router: str, session: zenoh.Session) -> Iterator[None]:
 
 
 @contextmanager
-def live_foxglove(router: str, session: zenoh.Session, out: Path) -> Iterator[None]:
+def live_foxglove(router: str, session: zenoh.Session, out: Path) -> Iterator[dict[str, float]]:
     """``skybridge foxglove`` and a Foxglove client subscribed to the bench bridge's state and
-    its first aircraft's location, for the block; the client's lines go to ``out``."""
+    its first aircraft's location, for the block; the client's counts go to ``out``. Yields a
+    dict that holds, after the block, the CPU seconds each process used."""
     port = free_port()
     server = subprocess.Popen(
         [sys.executable, "-m", "skybridge", "foxglove", "--port", str(port), "--connect", router],
@@ -155,18 +158,34 @@ def live_foxglove(router: str, session: zenoh.Session, out: Path) -> Iterator[No
             raise RuntimeError("skybridge foxglove did not declare its token in 30 s")
         topics = [f"{PREFIX}/c172/bench-rec/state", "foxglove/c172/bench-rec/0/location"]
         with out.open("w") as lines:
+            url = f"ws://127.0.0.1:{port}"
             client = subprocess.Popen(
-                ["node", str(FOXGLOVE_CLIENT), f"ws://127.0.0.1:{port}", "1e12", "3600", *topics],
+                ["node", str(FOXGLOVE_CLIENT), url, "1e12", "3600", "--count-only", *topics],
                 stdout=lines,
                 env={**os.environ, "NODE_PATH": str(NODE_MODULES)},
             )
         time.sleep(0.5)  # connected: the server advertises channels as the bridge publishes
-        yield
+        cpu_s: dict[str, float] = {}
+        yield cpu_s
     finally:
-        for process in (client, server):
+        for name, process in (("client", client), ("server", server)):
             if process is not None:
                 process.terminate()
+                # What the process used: the growth of the reaped children's usage.
+                before = children_cpu_s()
                 process.wait(timeout=30)
+                cpu_s[name] = children_cpu_s() - before
+
+
+def children_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _received(path: Path) -> list[str]:
+    """The counts line(s) the count-only client printed into the slot's file."""
+    lines = path.with_suffix(".jsonl").read_text().splitlines()
+    return [line for line in lines if line.startswith('{"received"')]
 
 
 def free_port() -> int:
@@ -231,15 +250,16 @@ def train_rate(trainer: Trainer, updates: int) -> float:
 def variant(name: str, router: str, session: zenoh.Session, path: Path) -> Iterator[Any]:
     """The block runs ``without`` anything more on the bus, with ``--record``'s recorder
     (yields its :class:`~recordings.process.RecorderProcess`), with a ``null`` subscriber or
-    with the live ``foxglove`` server and its client."""
+    with the live ``foxglove`` server and its client (yields their CPU seconds, filled in
+    once the block ends)."""
     if name == "without":
         yield None
     elif name == "null":
         with null_subscriber(router, session):
             yield None
     elif name == "foxglove":
-        with live_foxglove(router, session, path.with_suffix(".jsonl")):
-            yield None
+        with live_foxglove(router, session, path.with_suffix(".jsonl")) as cpu_s:
+            yield cpu_s
     else:
         with recording_process(path, session, [f"--connect={router}"], PREFIX) as recorder:
             yield recorder
@@ -263,20 +283,23 @@ def training_run(router: str, n: int, rounds: int, updates: int, folder: Path) -
     rates: dict[str, list[float]] = {name: [] for name in VARIANTS}
     outcomes: set[tuple[float, ...]] = set()  # what each slot's training ended with
     written = dropped = served = 0
+    live_cpu_s = {"server": 0.0, "client": 0.0}
     for k in range(rounds):
         turn = k % len(VARIANTS)
         for name in VARIANTS[turn:] + VARIANTS[:turn]:
             slot = Trainer.from_state(copy.deepcopy(start), envs, shaping=c172_progress)
             path = folder / f"record-{k}.mcap"
-            with variant(name, router, envs.bus.session, path) as recorder:
+            with variant(name, router, envs.bus.session, path) as extra:
                 rates[name].append(train_rate(slot, updates))
-            if recorder is not None:
-                summary = recorder.close()
+            if name == "record":
+                summary = extra.close()
                 written, dropped = written + summary.written, dropped + summary.dropped
                 summary.path.unlink()
             if name == "foxglove":
-                client_lines = path.with_suffix(".jsonl").read_text().splitlines()
-                served += sum(line.startswith('{"message"') for line in client_lines)
+                (counts,) = [json.loads(line)["received"] for line in _received(path)]
+                served += sum(counts.values())
+                for process, seconds in extra.items():
+                    live_cpu_s[process] += seconds
             outcomes.add(tuple(p.sum().item() for p in slot.model.parameters()))
     envs.close()
     ratios = {
@@ -291,6 +314,7 @@ def training_run(router: str, n: int, rounds: int, updates: int, folder: Path) -
         "written": written,
         "dropped": dropped,
         "served": served,
+        "live_cpu_s": live_cpu_s,
         "batch": trainer.config.batch_size,
         "identical": len(outcomes) == 1,
     }
@@ -359,7 +383,8 @@ def main() -> None:
         )
         print(
             f"  live foxglove      : {t['median']['foxglove']:>9.0f} env-steps/s (median), "
-            f"{t['served']} messages reached the Foxglove client in all"
+            f"{t['served']} messages reached the Foxglove client in all; CPU: server "
+            f"{t['live_cpu_s']['server']:.1f} s, client {t['live_cpu_s']['client']:.1f} s"
         )
         print(f"  ratio with / without: {t['ratio']['record']:.3f} (median of the rounds' ratios)")
         print(f"  ratio null / without: {t['ratio']['null']:.3f}")
