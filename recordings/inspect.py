@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import struct
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,6 +27,7 @@ from recordings.channels import SOURCE
 from recordings.foxglove import aircraft_of
 from recordings.reader import (
     READ_ERRORS,
+    OnProgress,
     RecordingError,
     check_file,
     is_bus,
@@ -166,7 +167,9 @@ class RecoverReport:
         return dataclasses.asdict(self)
 
 
-def recover(source: str | Path, output: str | Path) -> RecoverReport:
+def recover(
+    source: str | Path, output: str | Path, on_progress: OnProgress | None = None
+) -> RecoverReport:
     """Write every complete record of ``source`` (finished or not) into a finished ``output``.
 
     Each chunk is checked against its own CRC and decompressed on its own: a damaged chunk (a
@@ -174,13 +177,20 @@ def recover(source: str | Path, output: str | Path) -> RecoverReport:
     kept. Reading stops where the file stops making sense (a cut record, a broken length).
     The schemas and channels come from a first pass over everything readable (a finished
     file's summary repeats them), so the messages of a good chunk whose channel was defined in
-    a damaged one are kept too.
+    a damaged one are kept too. ``on_progress(done, total)`` hears the bytes read of the two
+    passes (``total`` is twice the file's size), after each top-level record.
     """
     source, output = check_file(source, finished=False), Path(output)
     if output.resolve() == source.resolve():
         raise RecordingError(f"{output}: the recovered file must not overwrite its source")
     total = source.stat().st_size
-    found = _Salvage(source)
+
+    def passes(first: int) -> Callable[[int], None] | None:
+        if on_progress is None:
+            return None
+        return lambda offset: on_progress(first + offset, 2 * total)
+
+    found = _Salvage(source, passes(0))
     definitions = [r for r in found.records() if isinstance(r, (Header, Schema, Channel))]
     header = next((r for r in definitions if isinstance(r, Header)), None)
     if header is None:
@@ -190,7 +200,7 @@ def recover(source: str | Path, output: str | Path) -> RecoverReport:
     output.parent.mkdir(parents=True, exist_ok=True)
     messages, last_time = 0, None
     channels: dict[int, int] = {}
-    salvage = _Salvage(source)
+    salvage = _Salvage(source, passes(total))
     with output.open("wb") as out:
         writer = Writer(out, compression=CompressionType.ZSTD)
         writer.start(header.profile, f"{header.library} (recovered by skybridge)")
@@ -218,6 +228,8 @@ def recover(source: str | Path, output: str | Path) -> RecoverReport:
                     record.create_time, record.log_time, record.name, record.media_type, record.data
                 )
         writer.finish()
+    if on_progress is not None:  # read to the end (the magic after the footer is no record)
+        on_progress(2 * total, 2 * total)
     cut = 0 if salvage.reason == "" else total - salvage.kept
     return RecoverReport(
         source=str(source),
@@ -237,8 +249,9 @@ def recover(source: str | Path, output: str | Path) -> RecoverReport:
 class _Salvage:
     """One pass over a possibly damaged file's records, chunks opened one by one."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, on_offset: Callable[[int], None] | None = None) -> None:
         self.path = path
+        self.on_offset = on_offset  # hears the offset after each top-level record
         self.kept = 0  # the offset after the last complete top-level record
         self.reason = ""  # why reading stopped before the end, "" if it did not
         self.footer = False
@@ -261,6 +274,8 @@ class _Salvage:
                         self.footer = self.footer or isinstance(record, Footer)
                         yield record
                     self.kept = f.tell()
+                    if self.on_offset is not None:
+                        self.on_offset(self.kept)
             except READ_ERRORS as exc:
                 self.reason = f"{type(exc).__name__}: {exc}".rstrip(": ")
 

@@ -19,8 +19,16 @@ import numpy as np
 
 from bridge.protocol import Event, ProtocolError, States, decode
 from recordings.foxglove import aircraft_of_state
-from recordings.reader import RecordingError, is_bus, iter_messages, open_recording, summary
+from recordings.reader import (
+    OnProgress,
+    RecordingError,
+    is_bus,
+    iter_messages,
+    open_recording,
+    summary,
+)
 
+PROGRESS_EVERY = 1000  # States messages between two progress reports
 SERIES = (
     "altitude_ft",
     "target_altitude_ft",
@@ -46,9 +54,13 @@ class Track:
     ends: list[tuple[float, str]] = field(default_factory=list)
 
 
-def read_track(path: str | Path, aircraft: str | None = None) -> Track:
+def read_track(
+    path: str | Path, aircraft: str | None = None, on_progress: OnProgress | None = None
+) -> Track:
     """The telemetry and episode events of ``aircraft`` (``sim/bridge/instance``; by default
-    the lowest-numbered aircraft in the first ``States`` message of the first bridge by key)."""
+    the lowest-numbered aircraft in the first ``States`` message of the first bridge by key).
+    ``on_progress(done, total)`` hears how many of the ``States`` messages have been read,
+    every :data:`PROGRESS_EVERY` and at the end."""
     with open_recording(path) as reader:
         found = summary(reader)
         topics = sorted(
@@ -59,10 +71,14 @@ def read_track(path: str | Path, aircraft: str | None = None) -> Track:
         if not topics:
             raise RecordingError(f"{path}: no States channel to plot")
         start = found.statistics.message_start_time if found.statistics else 0
+        counts = found.statistics.channel_message_counts if found.statistics else {}
+        total = sum(counts.get(c.id, 0) for c in found.channels.values() if c.topic in topics)
         seen: set[str] = set()
         points: list[tuple[float, dict[str, Any]]] = []
         event_topic = ""
-        for _, channel, message in iter_messages(reader, topics):
+        for done, (_, channel, message) in enumerate(iter_messages(reader, topics), 1):
+            if on_progress is not None and done % PROGRESS_EVERY == 0:
+                on_progress(done, total)
             try:
                 states = decode(message.data, States).states
             except ProtocolError:
@@ -76,6 +92,8 @@ def read_track(path: str | Path, aircraft: str | None = None) -> Track:
                 points.append(((message.log_time - start) / 1e9, state.telemetry))
                 if not event_topic:  # its events: <prefix>/<sim>/<bridge>/<i>/event
                     event_topic = f"{channel.topic.rsplit('/', 1)[0]}/{state.instance}/event"
+        if on_progress is not None:
+            on_progress(total, total)
         if aircraft is None:
             raise RecordingError(f"{path}: no valid States message to plot")
         if aircraft not in seen:
@@ -112,10 +130,15 @@ def _add_event(track: Track, at: float, payload: bytes) -> None:
 
 
 def plot_recording(
-    path: str | Path, out: str | Path, aircraft: str | None = None, title: str = ""
+    path: str | Path,
+    out: str | Path,
+    aircraft: str | None = None,
+    title: str = "",
+    on_progress: OnProgress | None = None,
 ) -> Path:
-    """Write the plot of ``aircraft`` in ``path`` to ``out`` (folders are created)."""
-    track = read_track(path, aircraft)
+    """Write the plot of ``aircraft`` in ``path`` to ``out`` (folders are created); reading
+    reports to ``on_progress`` as :func:`read_track` says."""
+    track = read_track(path, aircraft, on_progress)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     stride = max(1, len(track.time_s) // MAX_POINTS)

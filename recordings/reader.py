@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import struct
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +18,10 @@ from mcap.stream_reader import CRCValidationError
 from recordings.channels import BUS, SOURCE
 
 MAGIC = b"\x89MCAP0\r\n"
+
+
+# How far a long read is: ``(done, total)`` in the unit the reader says (messages or bytes).
+OnProgress = Callable[[int, int], None]
 
 
 class RecordingError(ValueError):

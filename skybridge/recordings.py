@@ -12,10 +12,18 @@ import json
 import os
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 from rich.console import Console
 from rich.live import Live
+from rich.progress import (
+    BarColumn,
+    Progress,
+    TaskProgressColumn,
+    TextColumn,
+    TimeRemainingColumn,
+)
 from rich.table import Table
 
 from bridge.options import (
@@ -27,7 +35,7 @@ from bridge.options import (
 from bridge.protocol import ServiceKeys
 from recordings.inspect import Inspection, RecoverReport, inspect_recording, recover
 from recordings.plot import plot_recording
-from recordings.reader import RecordingError
+from recordings.reader import OnProgress, RecordingError
 from recordings.recorder import Recorder, RecorderConfig, RecorderStats, stop_line
 from recordings.replay import ReplayConfig, replay
 from skybridge.console import error, failed
@@ -289,7 +297,8 @@ def run_inspect(args: argparse.Namespace) -> int:
         path = args.file
         if args.recover:
             out = args.output or path.with_name(f"{path.stem}-recovered{path.suffix or '.mcap'}")
-            report = recover(path, out)
+            with progress_bar(console, f"recovering {path}") as on_progress:
+                report = recover(path, out, on_progress)
             path = out
         found = inspect_recording(path)
     except (RecordingError, OSError) as exc:
@@ -365,6 +374,16 @@ def _print_inspection(console: Console, found: Inspection) -> None:
 # -- plot ---------------------------------------------------------------------------------------
 
 
+@contextlib.contextmanager
+def progress_bar(console: Console, description: str) -> Iterator[OnProgress]:
+    """A progress bar on ``console`` while the block reads, gone when it is done; yields the
+    ``on_progress(done, total)`` to give the reader."""
+    columns = (TextColumn(description), BarColumn(), TaskProgressColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=console, transient=True) as progress:
+        task = progress.add_task(description, total=None)
+        yield lambda done, total: progress.update(task, completed=done, total=total)
+
+
 def register_plot(subparsers: argparse._SubParsersAction) -> None:
     parser = _file_command(
         subparsers,
@@ -389,7 +408,8 @@ def run_plot(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     out = args.output or args.file.with_suffix(".png")
     try:
-        written = plot_recording(args.file, out, args.aircraft)
+        with progress_bar(console, f"reading {args.file}") as on_progress:
+            written = plot_recording(args.file, out, args.aircraft, on_progress=on_progress)
     except (RecordingError, OSError) as exc:
         return error(console, exc)
     print(f"plot: {written}")

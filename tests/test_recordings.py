@@ -21,6 +21,7 @@ from bridge.protocol import Control, Event, State, States, decode, encode, json_
 from bridge.server import Bridge
 from bridge.session import open_session
 from bridge.sims import SIMS
+from recordings import plot
 from recordings.channels import BUS, DERIVED, SOURCE
 from recordings.foxglove import Deriver, LocationFix
 from recordings.inspect import inspect_recording, recover
@@ -323,6 +324,21 @@ def test_plot_writes_a_png(flight, tmp_path, capsys):
     assert f"plot: {out}" in capsys.readouterr().out
     assert main(["plot", str(flight), "-o", str(out), "--aircraft", "c172/rec/9"]) == 2
     assert "c172/rec/1" in capsys.readouterr().err  # names the aircraft it has
+
+
+def test_plot_and_recover_report_their_progress_to_the_end(flight, tmp_path, monkeypatch):
+    monkeypatch.setattr(plot, "PROGRESS_EVERY", 10)
+    heard: list[tuple[int, int]] = []
+    plot.read_track(flight, "c172/rec/0", on_progress=lambda *report: heard.append(report))
+    states = len(read_channels(flight)["skybridge/c172/rec/state"])
+    assert states > 20
+    assert [done for done, _ in heard] == [*range(10, states + 1, 10), states]
+    assert {total for _, total in heard} == {states}
+    heard.clear()
+    recover(flight, tmp_path / "copy.mcap", on_progress=lambda *report: heard.append(report))
+    size = flight.stat().st_size
+    assert heard[-1] == (2 * size, 2 * size)
+    assert [done for done, _ in heard] == sorted(done for done, _ in heard)
 
 
 def torn(flight: Path, tmp_path: Path) -> Path:
