@@ -60,6 +60,16 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_listen_arguments(parser: argparse.ArgumentParser, port: int, port_help: str) -> None:
+    """``--port`` and ``--host``: where a service that clients reach (XPC, Foxglove) listens."""
+    parser.add_argument("--port", type=int, default=port, help=port_help)
+    parser.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to listen on (default 127.0.0.1; 0.0.0.0 serves other hosts)",
+    )
+
+
 def add_service_name_argument(parser: argparse.ArgumentParser, kind: str) -> None:
     """``--name``: the service's name in its liveliness token ``<prefix>/service/KIND/NAME``."""
     parser.add_argument(

@@ -10,6 +10,7 @@ from rich.console import Console
 
 from bridge.options import (
     add_bus_arguments,
+    add_listen_arguments,
     add_service_name_argument,
     open_bus_session,
     stop_on_signals,
@@ -27,17 +28,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=live.__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument(
-        "--port",
-        type=int,
-        default=live.DEFAULT_PORT,
-        help=f"WebSocket port (default {live.DEFAULT_PORT}, Foxglove's; 0 picks a free one)",
-    )
-    parser.add_argument(
-        "--host",
-        default="127.0.0.1",
-        help="address to listen on (default 127.0.0.1; 0.0.0.0 serves other hosts)",
-    )
+    port_help = f"WebSocket port (default {live.DEFAULT_PORT}, Foxglove's; 0 picks a free one)"
+    add_listen_arguments(parser, live.DEFAULT_PORT, port_help)
     parser.add_argument(
         "--layout",
         type=Path,

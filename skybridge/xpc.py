@@ -10,6 +10,7 @@ from rich.console import Console
 from bridge import xpc
 from bridge.options import (
     add_bus_arguments,
+    add_listen_arguments,
     add_service_name_argument,
     open_bus_session,
     stop_on_signals,
@@ -25,14 +26,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=xpc.__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument(
-        "--port", type=int, default=xpc.DEFAULT_PORT, help="UDP port (default 49009)"
-    )
-    parser.add_argument(
-        "--host",
-        default="127.0.0.1",
-        help="address to listen on (default 127.0.0.1; 0.0.0.0 serves other hosts)",
-    )
+    add_listen_arguments(parser, xpc.DEFAULT_PORT, f"UDP port (default {xpc.DEFAULT_PORT})")
     parser.add_argument(
         "--bridge", default=None, help="bridge whose instances are aircraft 0.. (default: first)"
     )
