@@ -103,9 +103,8 @@ def test_foxglove_client_gets_raw_and_derived_channels_matching_the_bus_within_a
         telemetry = published[fix.timestamp.sec * 1_000_000_000 + fix.timestamp.nsec]
         assert fix.latitude == telemetry["latitude_deg"]
         assert fix.longitude == telemetry["longitude_deg"]
-        assert (
-            0 <= message["received_ms"] - fix.timestamp.sec * 1e3 - fix.timestamp.nsec / 1e6 < 1000
-        )
+        latency_ms = message["received_ms"] - fix.timestamp.sec * 1e3 - fix.timestamp.nsec / 1e6
+        assert -1 < latency_ms < 1000  # (Date.now(): whole ms)
 
 
 def test_a_payload_that_fails_its_schema_goes_out_as_it_came_and_serving_goes_on(
