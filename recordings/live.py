@@ -8,9 +8,11 @@ the same panels.
 
 The subscriber only queues a sample; one thread decodes, derives and hands the bytes to the SDK,
 which sends them to the clients subscribed to the channel (nothing to a channel nobody
-watches). What the queue cannot hold (``max_queue``: a bus far faster than the thread) is
-dropped and counted, never blocked on: a live view must not slow the bus. A payload that fails
-its key's schema still goes out on its raw channel, as it came, and is counted in ``invalid``.
+watches). While no client subscribes to any channel, the thread only announces the channels of
+keys it has not seen, so a server beside a training run that nobody watches costs little. What
+the queue cannot hold (``max_queue``: a bus far faster than the thread) is dropped and counted,
+never blocked on: a live view must not slow the bus. A payload that fails its key's schema
+still goes out on its raw channel, as it came, and is counted in ``invalid``.
 """
 
 from __future__ import annotations
@@ -121,10 +123,15 @@ class LiveServer:
             self.forward(key, payload, log_time)
 
     def forward(self, key: str, payload: bytes, log_time: int) -> None:
-        """Send one bus message out on its raw channel, and what it derives on theirs."""
-        info, channel = self._channels.get(key) or self._open(bus_channel(key, payload))
-        channel.log(payload, log_time=log_time)
+        """Send one bus message out on its raw channel, and what it derives on theirs. While
+        no client subscribes to anything, a key seen before costs nothing more: its channels
+        are announced, and there is no one to send to."""
         self.counts["messages"] += 1
+        known = self._channels.get(key)
+        if known is not None and not self._subscriptions:
+            return
+        info, channel = known or self._open(bus_channel(key, payload))
+        channel.log(payload, log_time=log_time)
         if info.type is None:
             return
         try:

@@ -107,21 +107,50 @@ def test_foxglove_client_gets_raw_and_derived_channels_matching_the_bus_within_a
         assert -1 < latency_ms < 1000  # (Date.now(): whole ms)
 
 
+def test_with_no_client_only_new_keys_are_derived_and_announced(router_endpoint, hosted):
+    hosted("idle", 1)
+    session = open_session(connect=[router_endpoint])
+    live = LiveServer(session, LiveConfig(port=0))
+    env = RemoteEnv("c172", "idle", connect=[router_endpoint])
+    try:
+        with served(live, live.serve):
+            env.reset(seed=0)  # the state key's first message: its aircraft's channels
+            assert wait_until(lambda: live.counts["derived"] >= 2, timeout=10.0)
+            derived = live.counts["derived"]
+            for _ in range(20):
+                env.step(np.zeros(env.action_space.shape, np.float32))
+            assert wait_until(lambda: live.counts["messages"] >= 22, timeout=10.0)
+            assert live.counts["derived"] == derived  # nobody watches: nothing more derived
+            assert live.clients == 0
+    finally:
+        env.close()
+        session.close()
+
+
 def test_a_payload_that_fails_its_schema_goes_out_as_it_came_and_serving_goes_on(
     router_endpoint,
 ):
     session = open_session(connect=[router_endpoint])
     live = LiveServer(session, LiveConfig(port=0, prefix="livebad"))
+    key = "livebad/c172/b/state"
+    good = msgspec.json.encode(States(bridge="b", stamp_ns=time.time_ns(), states=[]))
     try:
         with served(live, live.serve):
-            key = "livebad/c172/b/state"
-            good = States(bridge="b", stamp_ns=time.time_ns(), states=[])
-            for payload in (b'{"bridge": 3}', b"\xff not json", msgspec.json.encode(good)):
+            session.put(key, good)  # the channel, announced to the client when it connects
+            assert wait_until(lambda: live.counts["messages"] == 1, timeout=10.0)
+            client = foxglove_client(live.url, 3, 30, key)
+            assert wait_until(lambda: live.clients == 1, timeout=20.0)
+            for payload in (b'{"bridge": 3}', b"not json at all", good):
                 session.put(key, payload)
-            assert wait_until(lambda: live.counts["messages"] == 3, timeout=10.0)
+            _, messages = read_client(client)
+            assert [m["text"].encode() for m in messages] == [
+                b'{"bridge": 3}',
+                b"not json at all",
+                good,
+            ]
             assert live.counts["invalid"] == 2
             session.put("livebad/other/key", b"\x00\x01")  # outside the layout: schemaless
-            assert wait_until(lambda: live.counts["messages"] == 4, timeout=10.0)
+            assert wait_until(lambda: live.counts["messages"] == 5, timeout=10.0)
             assert live.counts["dropped"] == 0
     finally:
         session.close()
