@@ -3,9 +3,20 @@ a service that failed while it ran (so a container's restart policy sees it)."""
 
 from __future__ import annotations
 
+from typing import Protocol
+
 from rich.console import Console
 
 EXIT_FAILED, EXIT_BAD_INPUT = 1, 2
+
+
+class Service(Protocol):
+    """A bus service's loop: ``serve()`` runs until the service is stopped; ``counts`` says
+    what it did."""
+
+    counts: dict[str, int]
+
+    def serve(self) -> None: ...
 
 
 def error(console: Console, message: object) -> int:
@@ -23,3 +34,14 @@ def failed(console: Console, message: object) -> int:
 
 def _say(console: Console, message: object) -> None:
     console.print(f"[red]error:[/red] {message}", highlight=False, soft_wrap=True)
+
+
+def serve_until_stopped(console: Console, name: str, what: str, service: Service) -> int:
+    """Run ``service`` until it is stopped, then print ``name: <counts>`` and return 0; a
+    crash is a failure (:data:`EXIT_FAILED`: the caller's stack then takes its token away)."""
+    try:
+        service.serve()
+    except Exception as exc:  # a bug: the service must not linger as if it served
+        return failed(console, f"{name}: the {what} stopped: {type(exc).__name__}: {exc}")
+    console.print(f"{name}: " + ", ".join(f"{v} {k}" for k, v in service.counts.items()))
+    return 0

@@ -18,7 +18,7 @@ from bridge.options import (
 from bridge.protocol import ServiceKeys
 from recordings import live
 from recordings.layout import FlightView, flight_layout, layout_json
-from skybridge.console import error, failed
+from skybridge.console import error, serve_until_stopped
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -76,13 +76,7 @@ def run(args: argparse.Namespace) -> int:
             f"foxglove: serving {args.prefix}/** on {server.url} (Foxglove: Open connection, "
             "Foxglove WebSocket); Ctrl-C stops"
         )
-        try:
-            server.serve()
-        except Exception as exc:  # a bug: the server must not linger as if it served
-            return failed(console, f"foxglove: the server stopped: {type(exc).__name__}: {exc}")
-        counts = ", ".join(f"{v} {k}" for k, v in server.counts.items())
-        console.print(f"foxglove: {counts}")
-    return 0
+        return serve_until_stopped(console, "foxglove", "server", server)
 
 
 def write_layout(args: argparse.Namespace, console: Console) -> int:

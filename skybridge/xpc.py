@@ -16,7 +16,7 @@ from bridge.options import (
     stop_on_signals,
 )
 from bridge.protocol import ServiceKeys
-from skybridge.console import error, failed
+from skybridge.console import error, serve_until_stopped
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -84,10 +84,4 @@ def run(args: argparse.Namespace) -> int:
             f"{'the client loop makes the time' if server.lockstep else 'free-running'}) on "
             f"udp {host}:{port}"
         )
-        try:
-            server.serve()
-        except Exception as exc:  # a bug: the adapter must not linger as if it served
-            return failed(console, f"xpc: the adapter stopped: {type(exc).__name__}: {exc}")
-        counts = ", ".join(f"{v} {k}" for k, v in server.counts.items())
-        console.print(f"xpc: {counts}")
-    return 0
+        return serve_until_stopped(console, "xpc", "adapter", server)
