@@ -519,9 +519,8 @@ class XpcServer:
         On a lockstep bridge, after the step the client's loop is due: each move of the
         adapter's reads the state it left in the same round trip (:meth:`_move`), and the
         states the bridge publishes for other clients' moves follow. On a real-time bridge: the
-        latest state the
-        bridge published; after a POSI, the one it published for the pose (at most
-        :data:`STATE_WAIT_S` away: the bridge puts it right after the reply). Until a state is
+        latest state the bridge published; after a POSI, the one it published for the pose (at
+        most :data:`STATE_WAIT_S` away: the bridge puts it right after the reply). Until a state is
         known, or if none comes in time, the read asks the bridge: a query, never a stale
         answer."""
         self._aircraft(ac)
