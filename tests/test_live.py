@@ -161,17 +161,22 @@ def test_a_payload_that_fails_its_schema_goes_out_as_it_came_and_serving_goes_on
     [
         (["--port", "70000"], "port must be 0..65535"),
         (["--prefix", "a*"], "prefix part 'a*' must be"),
+        (["--layout", "/no-such-folder/layout.json"], "No such file or directory"),
+        (["--layout", "unwritten.json", "--layout-bridge", "a b"], "bridge 'a b' must be"),
+        (["--layout", "unwritten.json", "--layout-instance", "-1"], "instance must be >= 0"),
     ],
 )
-def test_foxglove_command_rejects_bad_input_with_a_clear_error(args, message):
+def test_foxglove_command_rejects_bad_input_with_a_clear_error(tmp_path, args, message):
     result = subprocess.run(
         skybridge("foxglove", *args),
+        cwd=tmp_path,
         capture_output=True,
         text=True,
         timeout=60,
     )
     assert result.returncode == 2
-    assert message in result.stderr
+    assert message in " ".join(result.stderr.split())  # rich wraps long lines
+    assert not any(tmp_path.iterdir())  # no layout written
 
 
 def test_foxglove_command_refuses_a_port_in_use(router_endpoint):
