@@ -27,6 +27,8 @@ and for an agent named ``A`` (the trainer or the autopilot service)::
     <prefix>/agent/A              liveliness token of the agent
     <prefix>/agent/A/target       subscription: a new target for the aircraft the agent flies
     <prefix>/agent/A/status       publication: what the autopilot is doing (a few times a second)
+    <prefix>/agent/A/navigate     subscription: the autopilot's mission and navigation mode
+                                  (auto, guided, loiter, rtl, hold, manual)
     <prefix>/agent/A/metrics      publication: training figures after every update
 
 and for a service of kind ``K`` named ``N`` (the recorder, the MAVLink and XPC adapters, the
@@ -44,6 +46,7 @@ A query is answered with exactly one reply: the ``*Reply`` message, or an error 
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal, TypeVar
 
@@ -327,8 +330,109 @@ class AgentTarget(Message):
     altitude_ft: Altitude | None = None
 
 
+MissionCommand = Literal[
+    "waypoint",
+    "loiter_unlimited",
+    "loiter_turns",
+    "loiter_time",
+    "return_to_launch",
+    "jump",
+    "change_altitude",
+]
+Latitude = Annotated[float, Meta(ge=-89.0, le=89.0)]
+Longitude = Annotated[float, Meta(ge=-180.0, le=180.0)]
+Distance = Annotated[float, Meta(ge=0.0, le=100_000.0)]  # metres
+MAX_MISSION_ITEMS = 1000
+
+
+class MissionItem(Message):
+    """One item of a mission, as MAVLink's ``MISSION_ITEM_INT`` of the same command.
+
+    ``waypoint``: fly to ``latitude_deg`` / ``longitude_deg`` (reached within ``radius_m``, or
+    on passing it); ``loiter_*``: circle the point at ``radius_m``, ``clockwise`` or not, for
+    ever, ``turns`` times or ``time_s`` seconds; ``return_to_launch``: fly home and circle it;
+    ``jump``: go on at item ``jump_to``, ``repeat`` times (-1: for ever); ``change_altitude``:
+    the target altitude from now on. ``altitude_ft`` is above mean sea level; a navigation
+    item without one keeps the altitude target it has. Which fields each command needs:
+    :data:`MISSION_FIELDS` (:func:`check_mission`).
+    """
+
+    command: MissionCommand
+    latitude_deg: Latitude | None = None
+    longitude_deg: Longitude | None = None
+    altitude_ft: Altitude | None = None
+    radius_m: Distance | None = None
+    clockwise: bool = True
+    turns: Annotated[float, Meta(gt=0.0, le=1000.0)] | None = None
+    time_s: Annotated[float, Meta(gt=0.0, le=86_400.0)] | None = None
+    jump_to: Index | None = None
+    repeat: Annotated[int, Meta(ge=-1, le=10_000)] | None = None
+
+
+NAVIGATION_COMMANDS = (
+    "waypoint",
+    "loiter_unlimited",
+    "loiter_turns",
+    "loiter_time",
+    "return_to_launch",
+)
+# What each mission command needs besides its name.
+MISSION_FIELDS: dict[str, tuple[str, ...]] = {
+    "waypoint": ("latitude_deg", "longitude_deg"),
+    "loiter_unlimited": ("latitude_deg", "longitude_deg"),
+    "loiter_turns": ("latitude_deg", "longitude_deg", "turns"),
+    "loiter_time": ("latitude_deg", "longitude_deg", "time_s"),
+    "return_to_launch": (),
+    "jump": ("jump_to", "repeat"),
+    "change_altitude": ("altitude_ft",),
+}
+
+
+def check_mission(items: list[MissionItem]) -> str | None:
+    """The reason ``items`` cannot be flown, or ``None``."""
+    for index, item in enumerate(items):
+        missing = [name for name in MISSION_FIELDS[item.command] if getattr(item, name) is None]
+        if missing:
+            return f"item {index} ({item.command}) needs {', '.join(missing)}"
+        if item.command == "jump" and item.jump_to >= len(items):
+            return f"item {index} jumps to {item.jump_to}, beyond the mission's {len(items)} items"
+    if items and not any(item.command in NAVIGATION_COMMANDS for item in items):
+        return "the mission has no navigation item"
+    return None
+
+
+NavigationMode = Literal["hold", "auto", "guided", "loiter", "rtl", "manual"]
+
+
+class AgentNavigate(Message):
+    """A put on an agent's ``navigate`` key: a new mission, a new mode, or both (the mission is
+    taken first, so one put can upload a mission and start it).
+
+    ``mission``: the items flown in ``auto``, from item 0 (an empty list clears it). ``mode``:
+    ``hold`` flies the targets of the ``target`` key; ``auto`` the mission, from item
+    ``current`` if given; ``guided`` to ``latitude_deg`` / ``longitude_deg`` (and
+    ``altitude_ft``), then circles it at ``radius_m``; ``loiter`` circles where it is; ``rtl``
+    flies home and circles it; ``manual`` stops flying (whoever sends controls flies).
+    """
+
+    mode: NavigationMode | None = None
+    mission: Annotated[list[MissionItem], Meta(max_length=MAX_MISSION_ITEMS)] | None = None
+    latitude_deg: Latitude | None = None
+    longitude_deg: Longitude | None = None
+    altitude_ft: Altitude | None = None
+    radius_m: Distance | None = None
+    current: Index | None = None
+
+
 class AgentStatus(Message):
-    """Published by the autopilot service on its ``status`` key."""
+    """Published by the autopilot service on its ``status`` key.
+
+    The navigation fields say what the guidance is doing: its mode, the mission's length, the
+    item it flies (``mission_current``, -1 for none), how many items it has reached since the
+    mission started (``mission_reached``; the last one is ``last_reached``), the distance to
+    the point it flies to and the cross-track error of its leg (positive right of it), and its
+    home: the point under the episode's start, at the terrain's elevation.
+    """
 
     agent: str
     policy: str
@@ -344,6 +448,16 @@ class AgentStatus(Message):
     altitude_error_ft: Finite
     heading_error_deg: Finite
     in_band: bool
+    navigation: NavigationMode = "hold"
+    mission_items: Count = 0
+    mission_current: Annotated[int, Meta(ge=-1, lt=1 << 16)] = -1
+    mission_reached: Count = 0
+    last_reached: Index | None = None
+    distance_m: Finite | None = None
+    crosstrack_m: Finite | None = None
+    home_latitude_deg: Latitude | None = None
+    home_longitude_deg: Longitude | None = None
+    home_altitude_ft: Finite | None = None
 
 
 class TrainingMetrics(Message):
@@ -401,6 +515,7 @@ MESSAGES: tuple[type[Message], ...] = (
     Event,
     Diagnostics,
     AgentTarget,
+    AgentNavigate,
     AgentStatus,
     TrainingMetrics,
 )
@@ -432,6 +547,14 @@ class ProtocolError(ValueError):
 
 _encoder = msgspec.json.Encoder()
 _decoders: dict[type, msgspec.json.Decoder] = {}
+
+
+def home_below(telemetry: Mapping[str, Any]) -> tuple[float, float, float]:
+    """The home of an aircraft first seen with ``telemetry``: the point under it at the
+    terrain's elevation (latitude, longitude, feet above sea level), so that a ground station's
+    relative altitude is the height above the ground, as it expects."""
+    terrain_ft = telemetry["altitude_ft"] - telemetry["altitude_agl_ft"]
+    return telemetry["latitude_deg"], telemetry["longitude_deg"], terrain_ft
 
 
 def encode(message: Message) -> bytes:
@@ -549,6 +672,10 @@ class AgentKeys:
     @property
     def status(self) -> str:
         return f"{self.base}/status"
+
+    @property
+    def navigate(self) -> str:
+        return f"{self.base}/navigate"
 
     @property
     def metrics(self) -> str:

@@ -13,6 +13,7 @@ from typing import Any
 import msgspec
 
 from bridge.protocol import (
+    AgentNavigate,
     AgentStatus,
     AgentTarget,
     Control,
@@ -34,6 +35,7 @@ TYPES_BY_LEAF: dict[str, type[Message]] = {
     "metrics": TrainingMetrics,
     "status": AgentStatus,
     "target": AgentTarget,
+    "navigate": AgentNavigate,
 }
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"

@@ -8,6 +8,13 @@ each. Either way:
 * a put of an ``AgentTarget`` on ``<prefix>/agent/<name>/target`` commands a new target; the
   autopilot forwards it to the bridge's ``target`` query, so the bridge's telemetry, events and
   in-band figures follow it;
+* a put of an ``AgentNavigate`` on ``.../navigate`` gives it a mission, a navigation mode
+  (:mod:`agent.navigation`) or both: ``auto``
+  flies the mission, ``guided`` goes to a point and circles it, ``loiter`` circles where it is,
+  ``rtl`` flies home (the point under the episode's start) and circles it, ``hold`` flies the
+  targets put on ``target``, ``manual`` stops flying (whoever sends controls or steps flies).
+  The guidance's heading and altitude go to the bridge as targets, like a put on ``target``;
+  a heading put on ``target`` returns the autopilot to ``hold``;
 * an ``AgentStatus`` goes out on ``<prefix>/agent/<name>/status`` at most ``STATUS_HZ`` times a
   second of wall clock, and a liveliness token marks the agent's presence.
 """
@@ -27,12 +34,14 @@ import numpy as np
 import zenoh
 from rich.console import Console
 
+from agent.navigation import Guidance, Navigator, Position
 from agent.policy import load_policy
 from bridge.client import RemoteEnv
 from bridge.options import add_bus_arguments, bus_argv, open_bus_session, stop_on_signals
 from bridge.protocol import (
     DEFAULT_PREFIX,
     AgentKeys,
+    AgentNavigate,
     AgentStatus,
     AgentTarget,
     Control,
@@ -41,6 +50,7 @@ from bridge.protocol import (
     States,
     decode,
     encode,
+    home_below,
     payload_bytes,
 )
 from recordings.process import add_record_argument, recording_process, reports_recording_failure
@@ -49,6 +59,10 @@ from sim.flight import ALTITUDE_ERROR, HEADING_ERROR, Policy
 from skybridge.console import error
 
 STATUS_HZ = 5.0
+HEADING_RESEND_DEG = 0.5  # a guidance heading this close to the one sent is not sent again
+MANUAL_POLL_S = 0.1  # in manual, how often a lockstep autopilot looks for a new mode
+# What a lockstep autopilot reads to navigate, and to place home at an episode's start.
+NAVIGATION_FIELDS = [*Position.FIELDS, "altitude_agl_ft"]
 # (obs, action, reward, terminated, truncated, info) of one step: FlightLog.record fits.
 StepCallback = Callable[[np.ndarray, np.ndarray, float, bool, bool, dict[str, Any]], None]
 
@@ -70,11 +84,19 @@ class Autopilot:
         self.bridge, self.instance = self.env.bridge_info.bridge, instance
         self.keys = AgentKeys(name, prefix)
         self.targets: queue.SimpleQueue[AgentTarget] = queue.SimpleQueue()
+        self.commands: queue.SimpleQueue[AgentNavigate] = queue.SimpleQueue()
         self.rejected_targets = 0
+        self.rejected_commands = 0  # missions and modes that could not be flown
+        self.navigator: Navigator | None = None  # made once home is known
+        self.guidance: Guidance | None = None
+        self._sent: tuple[float, float | None] | None = None  # the guidance's last target
         self.rejected_states = 0  # malformed States publications, ignored
         self.stop = threading.Event()
         self._status = session.declare_publisher(self.keys.status)
-        self._target_sub = session.declare_subscriber(self.keys.target, self._on_target)
+        self._subscribers = [
+            session.declare_subscriber(self.keys.target, self._on_target),
+            session.declare_subscriber(self.keys.navigate, self._on_navigate),
+        ]
         self._token = session.liveliness().declare_token(self.keys.base)
         self._last_status = 0.0
         self.episode, self.step = 0, 0
@@ -86,7 +108,8 @@ class Autopilot:
     def close(self) -> None:
         self._publish_status(None, {}, "stopped", force=True)
         self._token.undeclare()
-        self._target_sub.undeclare()
+        for subscriber in self._subscribers:
+            subscriber.undeclare()
         self._status.undeclare()
         self.env.close()
 
@@ -96,8 +119,24 @@ class Autopilot:
         except ProtocolError:
             self.rejected_targets += 1
 
+    def _on_navigate(self, sample: zenoh.Sample) -> None:
+        try:
+            self.commands.put(decode(payload_bytes(sample.payload), AgentNavigate))
+        except ProtocolError:
+            self.rejected_commands += 1
+
+    @property
+    def navigating(self) -> bool:
+        """True while the guidance makes the targets (auto, guided, loiter, rtl)."""
+        return self.navigator is not None and self.navigator.mode not in ("hold", "manual")
+
+    @property
+    def manual(self) -> bool:
+        return self.navigator is not None and self.navigator.mode == "manual"
+
     def _apply_targets(self) -> bool:
-        """Forward the targets put since the last step; True if any was accepted."""
+        """Forward the targets put since the last step; True if any was accepted. A heading
+        ends navigation (the aircraft holds it); an altitude alone changes the guidance's."""
         applied = False
         while not self.targets.empty():
             target = self.targets.get()
@@ -106,7 +145,56 @@ class Autopilot:
                 applied = True
             except (ValueError, RuntimeError):
                 self.rejected_targets += 1
+                continue
+            if self.navigator is not None and target.heading_deg is not None:
+                self.navigator.mode = "hold"
+            elif self.navigator is not None and target.altitude_ft is not None:
+                self.navigator.hold_altitude(target.altitude_ft)
         return applied
+
+    def _place_home(self, telemetry: dict[str, Any]) -> None:
+        """Home is the point under the episode's start; a navigator keeps its mission."""
+        home = home_below(telemetry)
+        if self.navigator is None:
+            self.navigator = Navigator(home)
+        self.navigator.home = home
+
+    def _guide(self, telemetry: Callable[[], dict[str, Any]]) -> bool:
+        """Apply the missions and modes put since the last step and fly the guidance's
+        targets; ``telemetry`` reads the aircraft's, and is called only when needed. True when
+        the status should go out at once (a mode, mission or item changed)."""
+        if self.navigator is None or (self.commands.empty() and not self.navigating):
+            self.guidance = None
+            return False
+        position = Position.from_telemetry(telemetry())
+        changed = False
+        while not self.commands.empty():
+            command = self.commands.get()
+            try:
+                self.navigator.command(command, position)
+                changed = True
+            except ValueError:
+                self.rejected_commands += 1
+        reached = self.navigator.reached
+        self.guidance = self.navigator.update(position)
+        if self.guidance is not None:
+            self._fly_guidance(self.guidance)
+        return changed or reached != self.navigator.reached
+
+    def _fly_guidance(self, guidance: Guidance) -> None:
+        sent = self._sent
+        heading_moved = sent is None or abs(_wrap(guidance.heading_deg - sent[0])) >= (
+            HEADING_RESEND_DEG
+        )
+        if not heading_moved and guidance.altitude_ft == sent[1]:
+            return
+        try:
+            self.env.set_target(guidance.heading_deg, guidance.altitude_ft)
+        except (ValueError, RuntimeError):
+            self.rejected_commands += 1  # an altitude outside what the bridge flies
+            self.navigator.mode = "hold"
+            return
+        self._sent = (guidance.heading_deg, guidance.altitude_ft)
 
     def _reset(
         self, seed: int | None, options: dict[str, Any] | None
@@ -116,6 +204,8 @@ class Autopilot:
             self.policy.reset()
         obs, info = self.env.reset(seed=seed, options=options)
         self.episode, self.step = self.episode + 1, 0
+        self._place_home(self.env.telemetry(NAVIGATION_FIELDS))
+        self._sent = None
         return obs, info
 
     def fly_lockstep(
@@ -135,6 +225,12 @@ class Autopilot:
         started, flown = time.monotonic(), 0
         while not self.stop.is_set() and (max_steps is None or flown < max_steps):
             retargeted = self._apply_targets()
+            retargeted = self._guide(lambda: self.env.telemetry(NAVIGATION_FIELDS)) or retargeted
+            if self.manual:  # someone else flies: wait for a mode
+                self._publish_status(None, {}, "autopilot", force=retargeted)
+                self.stop.wait(MANUAL_POLL_S)
+                started = time.monotonic() - flown * period  # the pace starts again
+                continue
             action = self.policy.act(obs)
             obs, reward, terminated, truncated, info = self.env.step(action)
             flown += 1
@@ -192,9 +288,16 @@ class Autopilot:
                     state, obs, info = states.get(timeout=0.2)
                 except queue.Empty:
                     continue
-                if state.episode != self.episode and hasattr(self.policy, "reset"):
-                    self.policy.reset()  # the bridge started a new episode
+                if state.episode != self.episode or self.navigator is None:
+                    if hasattr(self.policy, "reset"):
+                        self.policy.reset()  # the bridge started a new episode
+                    self._place_home(state.telemetry)
                 self.episode, self.step = state.episode, state.step
+                retargeted = self._guide(lambda t=state.telemetry: t) or retargeted
+                if self.manual:  # someone else flies
+                    self._publish_status(obs, info, "autopilot", force=retargeted)
+                    retargeted = False
+                    continue
                 action = self.policy.act(obs)
                 control.put(encode(Control(action=[float(a) for a in action])))
                 sent += 1
@@ -231,8 +334,31 @@ class Autopilot:
             altitude_error_ft=float(obs[ALTITUDE_ERROR]),
             heading_error_deg=float(obs[HEADING_ERROR]),
             in_band=bool(info.get("in_band", False)),
+            **self._navigation_status(),
         )
         self._status.put(encode(status))
+
+    def _navigation_status(self) -> dict[str, Any]:
+        navigator = self.navigator
+        if navigator is None:
+            return {}
+        guidance = self.guidance
+        return {
+            "navigation": navigator.mode,
+            "mission_items": len(navigator.mission),
+            "mission_current": navigator.current,
+            "mission_reached": navigator.reached,
+            "last_reached": navigator.last_reached,
+            "distance_m": None if guidance is None else guidance.distance_m,
+            "crosstrack_m": None if guidance is None else guidance.crosstrack_m,
+            "home_latitude_deg": navigator.home[0],
+            "home_longitude_deg": navigator.home[1],
+            "home_altitude_ft": navigator.home[2],
+        }
+
+
+def _wrap(degrees: float) -> float:
+    return (degrees + 180.0) % 360.0 - 180.0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

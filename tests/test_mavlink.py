@@ -169,7 +169,13 @@ def test_answers_the_qgroundcontrol_connect_sequence(router_endpoint, hosted):
         assert params["TGT_HDG_DEG"] == pytest.approx(164.0)
         assert params["AP_ENGAGED"] == 1.0
         gcs.mav.mission_request_list_send(1, 1)
-        assert receive(gcs, "MISSION_COUNT").count == 0
+        assert receive(gcs, "MISSION_COUNT").count == 1  # no mission: only home, item 0
+        gcs.mav.mission_request_int_send(1, 1, 0)
+        home = receive(gcs, "MISSION_ITEM_INT", seq=0)
+        assert home.z == pytest.approx(0.0, abs=1.0)  # on the ground (sea level), not aloft
+        receive(gcs, "HOME_POSITION", altitude=round(home.z * 1000))
+        position = receive(gcs, "GLOBAL_POSITION_INT", system=1)
+        assert position.relative_alt / 1000 / FT == pytest.approx(6000.0, abs=300.0)
         # MAVLink FTP (MAVProxy fetches parameters so first): a NAK at once, no files.
         open_file_ro = struct.pack("<HBBBBBBI", 7, 0, 4, 0, 0, 0, 0, 0) + b"@PARAM/param.pck"
         gcs.mav.file_transfer_protocol_send(0, 1, 1, list(open_file_ro.ljust(251, b"\0")))
@@ -178,6 +184,9 @@ def test_answers_the_qgroundcontrol_connect_sequence(router_endpoint, hosted):
         )
         assert (seq, opcode, size, req_opcode) == (8, 129, 1, 4)
         ack = command(gcs, mav.MAV_CMD_NAV_TAKEOFF)
+        assert ack.result == mav.MAV_RESULT_DENIED
+        assert "take-off" in receive(gcs, "STATUSTEXT").text
+        ack = command(gcs, mav.MAV_CMD_DO_SET_SERVO, 1, 1500)
         assert ack.result == mav.MAV_RESULT_UNSUPPORTED
         ack = command(gcs, mav.MAV_CMD_SET_MESSAGE_INTERVAL, math.nan, 1e5)  # a NaN message id
         assert ack.result == mav.MAV_RESULT_DENIED
@@ -200,8 +209,9 @@ def test_answers_the_qgroundcontrol_connect_sequence(router_endpoint, hosted):
             ack = command(gcs, mav.MAV_CMD_DO_REPOSITION, -1, 0, 0, 175.0, nan, nan, nan)
             assert ack.result == mav.MAV_RESULT_ACCEPTED
             assert wait_until(lambda: probe.telemetry()["target_heading_deg"] == 175.0)
-            ack = command(gcs, mav.MAV_CMD_DO_REPOSITION, -1, 0, 0, nan, 47.0, -122.0, 2000.0)
-            assert ack.result == mav.MAV_RESULT_DENIED  # goto a position: not a target here
+            ack = command(gcs, mav.MAV_CMD_DO_REPOSITION, -1, 0, 0, nan, 47.0, nan, 2000.0)
+            assert ack.result == mav.MAV_RESULT_DENIED  # a latitude without a longitude
+            assert "both" in receive(gcs, "STATUSTEXT").text
         finally:
             probe.close()
         # The second aircraft is vehicle 2; no autopilot flies it.
@@ -217,7 +227,7 @@ def test_answers_the_qgroundcontrol_connect_sequence(router_endpoint, hosted):
         ack = command(gcs, mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 1)
         assert ack.result == mav.MAV_RESULT_ACCEPTED
         receive(gcs, "HEARTBEAT", custom_mode=MODE_AUTOPILOT)
-        assert vehicle.counts["denied"] == 6
+        assert vehicle.counts["denied"] == 7
         assert vehicle.counts["unsupported"] == 1
 
 

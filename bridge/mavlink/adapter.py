@@ -54,12 +54,13 @@ class MavlinkAdapter:
         envelope = envelope or Envelope()
         self.streams = Streams(self.link, self.fleet)
         commands = Commands(self.link, self.fleet, envelope, self.streams.commands())
+        self.missions = Missions(self.link, self.fleet)
         # Every message a vehicle answers, by message id, to its service's handler.
         self.handlers: dict[int, MessageHandler] = {
             **self.streams.messages(),
             **commands.messages(),
             **Params(self.link, self.fleet, envelope).messages(),
-            **Missions(self.link).messages(),
+            **self.missions.messages(),
             **Ftp(self.link).messages(),
         }
         self.ground_stations: set[tuple[int, int]] = set()  # (system, component) heard from
@@ -103,8 +104,18 @@ class MavlinkAdapter:
             now = time.monotonic()
             wake = now + 0.05
             for vehicle in list(self.fleet.vehicles.values()):
+                self._tell(vehicle, now)
                 wake = min(wake, self.streams.send_due(vehicle, now))
             self.link.wait(max(0.0, wake - time.monotonic()))
+
+    def _tell(self, vehicle: Vehicle, now: float) -> None:
+        """What the bus says a GCS should hear at once: episode ends, items reached, uploads
+        given up."""
+        for severity, text in vehicle.notices:
+            self.link.statustext(vehicle, severity, text)
+        vehicle.notices.clear()
+        self.missions.announce(vehicle)
+        self.missions.expire_uploads(vehicle, now)
 
     def _receive(self) -> None:
         for msg in self.link.receive():

@@ -2,21 +2,42 @@
 (this module's and those the other services add), and is acknowledged with a ``COMMAND_ACK``;
 a command no handler knows is ``UNSUPPORTED``.
 
-This module's commands: ``DO_SET_MODE`` (custom mode PAUSED pauses the aircraft on its bridge,
-MANUAL or AUTOPILOT release it), and the target commands, which put an ``AgentTarget`` on the
-autopilot flying the aircraft or are ``DENIED`` with the reason in a ``STATUSTEXT``.
+This module's commands: the modes (``DO_SET_MODE``, and the ``SET_MODE`` message, answered
+with the ``COMMAND_ACK`` of ``DO_SET_MODE`` as ArduPilot does): PAUSED pauses the aircraft on
+its bridge, the others release it and put the navigation mode on the autopilot flying it
+(AUTO the mission, GUIDED a point, LOITER, RTL, AUTOPILOT its targets, MANUAL nothing: the
+policy stops flying); ``NAV_RETURN_TO_LAUNCH``, ``MISSION_START``, ``DO_SET_MISSION_CURRENT``,
+``NAV_LOITER_UNLIM``, ``DO_REPOSITION`` (a point: GUIDED; altitude and yaw: targets) and the
+``SET_POSITION_TARGET_GLOBAL_INT`` message (GUIDED, answered with the
+``POSITION_TARGET_GLOBAL_INT`` taken); the target commands, which put an ``AgentTarget`` on
+the autopilot; ``TIMESYNC``, answered as its protocol says; and the commands an airborne
+simulation refuses with a reason (disarm, land, take off, airspeed). Every refusal is
+``DENIED`` with the reason in a ``STATUSTEXT``.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Mapping
 from typing import Any
 
+import msgspec
+
 from bridge.mavlink.dialect import mav
 from bridge.mavlink.envelope import Envelope
-from bridge.mavlink.fleet import MODE_NAMES, MODE_PAUSED, Fleet, Vehicle
+from bridge.mavlink.fleet import (
+    MODE_AUTO,
+    MODE_GUIDED,
+    MODE_MANUAL,
+    MODE_NAMES,
+    MODE_PAUSED,
+    NAVIGATION_MODES,
+    Fleet,
+    Vehicle,
+)
 from bridge.mavlink.link import CommandHandler, Link, MessageHandler, Outcome
+from bridge.protocol import AgentNavigate
 from sim.units import M_PER_FT
 
 # Frames of a target altitude: relative to home, or above mean sea level.
@@ -49,6 +70,13 @@ class Commands:
             mav.MAV_CMD_GUIDED_CHANGE_HEADING: self.guided_change_heading,
             mav.MAV_CMD_DO_CHANGE_SPEED: self.change_speed,
             mav.MAV_CMD_GUIDED_CHANGE_SPEED: self.change_speed,
+            mav.MAV_CMD_NAV_RETURN_TO_LAUNCH: self.return_to_launch,
+            mav.MAV_CMD_MISSION_START: self.mission_start,
+            mav.MAV_CMD_DO_SET_MISSION_CURRENT: self.set_mission_current,
+            mav.MAV_CMD_NAV_LOITER_UNLIM: self.loiter,
+            mav.MAV_CMD_COMPONENT_ARM_DISARM: self.arm_disarm,
+            mav.MAV_CMD_NAV_LAND: self._refuse("no landing: the simulated aircraft stays aloft"),
+            mav.MAV_CMD_NAV_TAKEOFF: self._refuse("no take-off: the aircraft starts in the air"),
             **others,
         }
 
@@ -56,6 +84,9 @@ class Commands:
         return {
             mav.MAVLINK_MSG_ID_COMMAND_LONG: self.command_long,
             mav.MAVLINK_MSG_ID_COMMAND_INT: self.command_int,
+            mav.MAVLINK_MSG_ID_SET_MODE: self.set_mode,
+            mav.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self.set_position_target,
+            mav.MAVLINK_MSG_ID_TIMESYNC: self.timesync,
         }
 
     # -- the messages ---------------------------------------------------------------------------
@@ -69,6 +100,43 @@ class Commands:
         lon = math.nan if msg.y == 0x7FFFFFFF else msg.y / 1e7
         params = (msg.param1, msg.param2, msg.param3, msg.param4, lat, lon, msg.z)
         self._command(vehicle, msg, msg.command, params, msg.frame)
+
+    def set_mode(self, vehicle: Vehicle, msg: Any) -> None:
+        params = (float(msg.base_mode), float(msg.custom_mode), 0, 0, 0, 0, 0)
+        self._command(vehicle, msg, mav.MAV_CMD_DO_SET_MODE, params, None)
+
+    def set_position_target(self, vehicle: Vehicle, msg: Any) -> None:
+        """GUIDED to the message's point (its velocity and acceleration fields are ignored),
+        echoed as the ``POSITION_TARGET_GLOBAL_INT`` taken; a refusal in a ``STATUSTEXT``."""
+        lat, lon = msg.lat_int / 1e7, msg.lon_int / 1e7
+        target: dict[str, float] = {}
+        reason = self._altitude_target(vehicle, msg.alt, msg.coordinate_frame, target)
+        if reason is None:
+            reason = self._guided(vehicle, lat, lon, target.get("altitude_ft"))
+        if reason is not None:
+            self.link.statustext(vehicle, mav.MAV_SEVERITY_WARNING, reason)
+            return
+        self.link.send(vehicle).position_target_global_int_send(
+            msg.time_boot_ms,
+            msg.coordinate_frame,
+            msg.type_mask,
+            msg.lat_int,
+            msg.lon_int,
+            msg.alt,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
+
+    def timesync(self, vehicle: Vehicle, msg: Any) -> None:
+        """A request (``tc1`` 0) is answered with our clock in ``tc1`` and its ``ts1``."""
+        if msg.tc1 == 0:
+            self.link.send(vehicle).timesync_send(time.monotonic_ns(), msg.ts1)
 
     def _command(
         self, vehicle: Vehicle, msg: Any, command: int, p: tuple[float, ...], frame: int | None
@@ -93,14 +161,80 @@ class Commands:
     # -- the commands ---------------------------------------------------------------------------
 
     def do_set_mode(self, vehicle: Vehicle, p: tuple[float, ...], frame: int | None) -> Outcome:
-        """PAUSED pauses the aircraft on its bridge; the others release it (what flies it
-        then is whoever flies it: the mode follows)."""
+        """PAUSED pauses the aircraft on its bridge; the others release it and put their
+        navigation mode on its autopilot (MANUAL without one is what it already is)."""
         mode = int(p[1])
         if mode not in MODE_NAMES:
-            return Outcome(mav.MAV_RESULT_DENIED)
-        if not self.fleet.pause(vehicle, mode == MODE_PAUSED):
+            known = ", ".join(f"{number} {name}" for number, name in MODE_NAMES.items())
+            return self._denied(vehicle, f"mode {mode}: use {known}")
+        if mode != MODE_PAUSED and self.fleet.agent_of(vehicle) is None and mode != MODE_MANUAL:
+            return self._denied(vehicle, f"{MODE_NAMES[mode]}: no autopilot flies this aircraft")
+        if vehicle.paused != (mode == MODE_PAUSED) and not self.fleet.pause(
+            vehicle, mode == MODE_PAUSED
+        ):
             return Outcome(mav.MAV_RESULT_FAILED)
-        return Outcome(mav.MAV_RESULT_ACCEPTED)
+        if mode == MODE_PAUSED or self.fleet.agent_of(vehicle) is None:
+            return Outcome(mav.MAV_RESULT_ACCEPTED)
+        if mode == MODE_AUTO and not self.fleet.mission_of(vehicle):
+            return self._denied(vehicle, "auto: no mission, upload one first")
+        if mode == MODE_GUIDED:  # no point given: where it is
+            t = vehicle.telemetry
+            return self._outcome(
+                vehicle, self._guided(vehicle, t["latitude_deg"], t["longitude_deg"])
+            )
+        return self._navigate(vehicle, AgentNavigate(mode=NAVIGATION_MODES[mode]))
+
+    def return_to_launch(
+        self, vehicle: Vehicle, p: tuple[float, ...], frame: int | None
+    ) -> Outcome:
+        return self._navigate(vehicle, AgentNavigate(mode="rtl"))
+
+    def mission_start(self, vehicle: Vehicle, p: tuple[float, ...], frame: int | None) -> Outcome:
+        if not self.fleet.mission_of(vehicle):
+            return self._denied(vehicle, "mission start: no mission, upload one first")
+        first = int(p[0])
+        command = AgentNavigate(mode="auto", current=max(0, first - 1) if first > 0 else None)
+        return self._navigate(vehicle, command)
+
+    def set_mission_current(
+        self, vehicle: Vehicle, p: tuple[float, ...], frame: int | None
+    ) -> Outcome:
+        seq = int(p[0])
+        count = len(self.fleet.mission_of(vehicle))
+        if not 1 <= seq <= count:
+            return self._denied(vehicle, f"set current: no item {seq} (1..{count})")
+        return self._navigate(vehicle, AgentNavigate(current=seq - 1))
+
+    def loiter(self, vehicle: Vehicle, p: tuple[float, ...], frame: int | None) -> Outcome:
+        radius = abs(p[2]) if math.isfinite(p[2]) and p[2] != 0 else None
+        return self._navigate(vehicle, AgentNavigate(mode="loiter", radius_m=radius))
+
+    def arm_disarm(self, vehicle: Vehicle, p: tuple[float, ...], frame: int | None) -> Outcome:
+        if p[0] == 1:
+            return Outcome(mav.MAV_RESULT_ACCEPTED)  # airborne: armed already
+        return self._denied(vehicle, "no disarming: the aircraft is in the air")
+
+    def _refuse(self, reason: str) -> CommandHandler:
+        return lambda vehicle, p, frame: self._denied(vehicle, reason)
+
+    def _guided(
+        self, vehicle: Vehicle, lat: float, lon: float, altitude_ft: float | None = None
+    ) -> str | None:
+        """GUIDED to a point, then circling it: the reason it cannot be, or ``None``."""
+        fields = {"mode": "guided", "latitude_deg": lat, "longitude_deg": lon}
+        if altitude_ft is not None:
+            fields["altitude_ft"] = altitude_ft
+        try:
+            command = msgspec.convert(fields, AgentNavigate)  # the bus's range checks
+        except msgspec.ValidationError as exc:
+            return f"guided: {exc}"
+        return self.fleet.navigate(vehicle, command)
+
+    def _navigate(self, vehicle: Vehicle, command: AgentNavigate) -> Outcome:
+        return self._outcome(vehicle, self.fleet.navigate(vehicle, command))
+
+    def _outcome(self, vehicle: Vehicle, reason: str | None) -> Outcome:
+        return Outcome(mav.MAV_RESULT_ACCEPTED) if reason is None else self._denied(vehicle, reason)
 
     def do_change_altitude(
         self, vehicle: Vehicle, p: tuple[float, ...], frame: int | None
@@ -117,10 +251,18 @@ class Commands:
         return self._retarget(vehicle, target, reason)
 
     def do_reposition(self, vehicle: Vehicle, p: tuple[float, ...], frame: int | None) -> Outcome:
+        """A point: GUIDED to it (at param 7's altitude, if given); without one, the altitude
+        and yaw as targets."""
         target: dict[str, float] = {}
         reason: str | None = None
+        if math.isfinite(p[4]) and math.isfinite(p[5]):
+            if math.isfinite(p[6]):
+                reason = self._altitude_target(vehicle, p[6], _amsl_unless(frame), target)
+            if reason is None:
+                reason = self._guided(vehicle, p[4], p[5], target.get("altitude_ft"))
+            return self._outcome(vehicle, reason)
         if math.isfinite(p[4]) or math.isfinite(p[5]):
-            reason = "reposition: altitude and yaw only, NaN lat/lon"
+            reason = "reposition: give both latitude and longitude, or neither"
         if reason is None and math.isfinite(p[3]):
             reason = self.envelope.check_heading(p[3] % 360.0)
             target["heading_deg"] = p[3] % 360.0

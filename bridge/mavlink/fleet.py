@@ -20,25 +20,52 @@ from typing import Any
 import zenoh
 
 from bridge.bus import BridgeError, Bus
+from bridge.mavlink.dialect import mav
 from bridge.protocol import (
     AgentKeys,
+    AgentNavigate,
     AgentStatus,
     AgentTarget,
     Event,
     GetReply,
     GetRequest,
     Keys,
+    MissionItem,
+    NavigationMode,
     PauseReply,
     PauseRequest,
     States,
     decode,
     encode,
+    home_below,
     payload_bytes,
 )
 
-# HEARTBEAT custom_mode values.
+# HEARTBEAT custom_mode values. AUTO, RTL, LOITER and GUIDED are ArduPlane's numbers, so that
+# ground stations that read a fixed wing's modes from ArduPlane's table (MAVProxy's ``mode
+# auto``) name and send them; 1 (the policy holds its targets) and 2 (paused) are this
+# adapter's own (ArduPlane's CIRCLE and STABILIZE numbers).
 MODE_MANUAL, MODE_AUTOPILOT, MODE_PAUSED = 0, 1, 2
-MODE_NAMES = {MODE_MANUAL: "manual", MODE_AUTOPILOT: "autopilot", MODE_PAUSED: "paused"}
+MODE_AUTO, MODE_RTL, MODE_LOITER, MODE_GUIDED = 10, 11, 12, 15
+MODE_NAMES = {
+    MODE_MANUAL: "manual",
+    MODE_AUTOPILOT: "autopilot",
+    MODE_PAUSED: "paused",
+    MODE_AUTO: "auto",
+    MODE_RTL: "rtl",
+    MODE_LOITER: "loiter",
+    MODE_GUIDED: "guided",
+}
+# The autopilot's navigation mode (AgentStatus.navigation) each flying mode is.
+NAVIGATION_MODES: dict[int, NavigationMode] = {
+    MODE_MANUAL: "manual",
+    MODE_AUTOPILOT: "hold",
+    MODE_AUTO: "auto",
+    MODE_RTL: "rtl",
+    MODE_LOITER: "loiter",
+    MODE_GUIDED: "guided",
+}
+FLYING_MODES = {navigation: mode for mode, navigation in NAVIGATION_MODES.items()}
 AGENT_LOST_S = 3.0  # an autopilot silent this long no longer flies its aircraft
 TELEMETRY_RETRY_S = 1.0  # a vehicle whose bridge did not answer its get asks again this often
 # The telemetry the streamed messages are made of, and the values their fields carry: a
@@ -50,6 +77,7 @@ TELEMETRY_RANGES: dict[str, tuple[float, float]] = {
     "latitude_deg": (-90.0, 90.0),
     "longitude_deg": (-180.0, 180.0),
     "altitude_ft": (-3e6, 3e6),
+    "altitude_agl_ft": (-3e6, 3e6),
     "groundspeed_kts": (0.0, 1e6),
     **dict.fromkeys(
         (
@@ -93,11 +121,15 @@ class Vehicle:
     telemetry: dict[str, Any] = field(default_factory=dict)
     episode: int = -1
     paused: bool = False
-    home: tuple[float, float, float] | None = None  # lat, lon, altitude ft
+    home: tuple[float, float, float] | None = None  # lat, lon, terrain ft (AMSL)
     intervals: dict[int, float] = field(default_factory=dict)  # stream intervals by message id
     due: dict[int, float] = field(default_factory=dict)
     seq: int = 0  # the next MAVLink sequence number
     fetch_due: float = 0.0  # when to ask its bridge for the telemetry, while it has none
+    notices: list[tuple[int, str]] = field(default_factory=list)  # STATUSTEXTs to send
+    reached: list[int] = field(default_factory=list)  # mission items reached, to announce
+    reached_seen: int = 0  # the autopilot's count of items reached, as last announced
+    upload: Any = None  # a mission upload under way (bridge.mavlink.missions)
 
     def update(self, telemetry: dict[str, Any], episode: int | None = None) -> None:
         """Take ``telemetry`` (of ``episode``, if known); raise ``ValueError``, keeping the
@@ -109,11 +141,7 @@ class Vehicle:
         if episode is not None and episode != self.episode:
             self.episode, self.home = episode, None
         if self.home is None:
-            self.home = (
-                telemetry["latitude_deg"],
-                telemetry["longitude_deg"],
-                telemetry["altitude_ft"],
-            )
+            self.home = home_below(telemetry)
 
 
 class Fleet:
@@ -139,6 +167,7 @@ class Fleet:
         self._sysids: dict[tuple[str, int], int] = {}
         self._agents: dict[tuple[str, int], tuple[AgentStatus, float]] = {}
         self._live_agents: set[str] = set()
+        self.missions: dict[str, list[MissionItem]] = {}  # the last mission put, by agent
         self._inbox: queue.SimpleQueue[tuple[str, zenoh.Sample]] = queue.SimpleQueue()
         self._intake: dict[str, Callable[[zenoh.Sample], None]] = {
             "token": self._on_token,
@@ -146,6 +175,7 @@ class Fleet:
             "state": self._on_state,
             "event": self._on_event,
             "status": self._on_status,
+            "navigate": self._on_navigate,
         }
         self.bus = Bus(sim, prefix=prefix, timeout=2.0, session=session)
         keys = Keys(sim, "*", prefix)
@@ -162,6 +192,7 @@ class Fleet:
                 keys.instance_verb("*", "event"), lambda s: self._inbox.put(("event", s))
             ),
             session.declare_subscriber(agents.status, lambda s: self._inbox.put(("status", s))),
+            session.declare_subscriber(agents.navigate, lambda s: self._inbox.put(("navigate", s))),
         ]
 
     def close(self) -> None:
@@ -240,12 +271,33 @@ class Fleet:
     def _on_event(self, sample: zenoh.Sample) -> None:
         event = decode(payload_bytes(sample.payload), Event)
         vehicle = self.vehicles.get((event.bridge, event.instance))
-        if vehicle is not None and event.kind in ("pause", "resume"):
+        if vehicle is None:
+            return
+        if event.kind in ("pause", "resume"):
             vehicle.paused = event.kind == "pause"
+        elif event.kind == "episode_end":
+            vehicle.notices.append(
+                (mav.MAV_SEVERITY_WARNING, f"episode {event.episode} ended: {event.detail}")
+            )
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         status = decode(payload_bytes(sample.payload), AgentStatus)
-        self._agents[(status.bridge, status.instance)] = (status, time.monotonic())
+        key = (status.bridge, status.instance)
+        self._agents[key] = (status, time.monotonic())
+        vehicle = self.vehicles.get(key)
+        if vehicle is None:
+            return
+        if status.mission_reached < vehicle.reached_seen:  # a new mission: counts start again
+            vehicle.reached_seen = 0
+        if status.mission_reached > vehicle.reached_seen and status.last_reached is not None:
+            vehicle.reached.append(status.last_reached)
+        vehicle.reached_seen = status.mission_reached
+
+    def _on_navigate(self, sample: zenoh.Sample) -> None:
+        command = decode(payload_bytes(sample.payload), AgentNavigate)
+        if command.mission is not None:
+            agent = str(sample.key_expr).split("/")[-2]
+            self.missions[agent] = list(command.mission)
 
     def _on_agent(self, sample: zenoh.Sample) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -271,7 +323,24 @@ class Fleet:
     def mode_of(self, vehicle: Vehicle) -> int:
         if vehicle.paused:
             return MODE_PAUSED
-        return MODE_AUTOPILOT if self.agent_of(vehicle) is not None else MODE_MANUAL
+        agent = self.agent_of(vehicle)
+        return MODE_MANUAL if agent is None else FLYING_MODES[agent.navigation]
+
+    def mission_of(self, vehicle: Vehicle) -> list[MissionItem]:
+        """The mission last put for the autopilot flying ``vehicle`` (none without one)."""
+        agent = self.agent_of(vehicle)
+        return [] if agent is None else self.missions.get(agent.agent, [])
+
+    def navigate(self, vehicle: Vehicle, command: AgentNavigate) -> str | None:
+        """Put ``command`` on the navigate key of the autopilot flying ``vehicle``; the reason
+        it cannot be, or ``None``."""
+        agent = self.agent_of(vehicle)
+        if agent is None:
+            return "no autopilot flies this aircraft"
+        self.session.put(AgentKeys(agent.agent, self.prefix).navigate, encode(command))
+        if command.mission is not None:
+            self.missions[agent.agent] = list(command.mission)
+        return None
 
     def retarget(self, vehicle: Vehicle, target: dict[str, float]) -> str | None:
         """Put ``target`` on the target key of the autopilot flying ``vehicle``; the reason

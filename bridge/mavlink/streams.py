@@ -25,12 +25,16 @@ STREAMS: dict[int, float] = {
     mav.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0 / 5,
     mav.MAVLINK_MSG_ID_VFR_HUD: 1.0 / 4,
     mav.MAVLINK_MSG_ID_HOME_POSITION: 2.0,
+    mav.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
+    mav.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT: 1.0,
 }
 # REQUEST_DATA_STREAM groups (ArduPilot's tables, restricted to what this vehicle sends).
 DATA_STREAMS: dict[int, tuple[int, ...]] = {
     mav.MAV_DATA_STREAM_EXTENDED_STATUS: (
         mav.MAVLINK_MSG_ID_SYS_STATUS,
         mav.MAVLINK_MSG_ID_GPS_RAW_INT,
+        mav.MAVLINK_MSG_ID_MISSION_CURRENT,
+        mav.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT,
     ),
     mav.MAV_DATA_STREAM_POSITION: (mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,),
     mav.MAV_DATA_STREAM_EXTRA1: (mav.MAVLINK_MSG_ID_ATTITUDE,),
@@ -60,6 +64,8 @@ class Streams:
             mav.MAVLINK_MSG_ID_VFR_HUD: self._vfr_hud,
             mav.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
             mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+            mav.MAVLINK_MSG_ID_MISSION_CURRENT: self._mission_current,
+            mav.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT: self._nav_controller_output,
         }
 
     def messages(self) -> dict[int, MessageHandler]:
@@ -260,6 +266,33 @@ class Streams:
         policy = (agent.policy if agent else "").encode()[:8].ljust(8, b"\0")
         self.link.send(vehicle).autopilot_version_send(
             CAPABILITIES, 1, 0, 0, 0, list(policy), [0] * 8, [0] * 8, 0, 0, vehicle.sysid
+        )
+
+    def _mission_current(self, vehicle: Vehicle) -> None:
+        """The item flown (MAVLink's numbering: 0 is home), and the mission's length."""
+        agent = self.fleet.agent_of(vehicle)
+        seq = 0 if agent is None else max(0, agent.mission_current + 1)
+        total = 0 if agent is None else agent.mission_items
+        self.link.send(vehicle).mission_current_send(seq, total)
+
+    def _nav_controller_output(self, vehicle: Vehicle) -> None:
+        """The guidance's distance to its point and cross-track error (0 while it has none);
+        the bearings are the targets the policy flies."""
+        agent = self.fleet.agent_of(vehicle)
+        t = vehicle.telemetry
+        heading = round(t.get("target_heading_deg", t["heading_true_deg"]))
+        altitude_error_m = 0.0 if agent is None else -agent.altitude_error_ft * M_PER_FT
+        distance = 0 if agent is None or agent.distance_m is None else agent.distance_m
+        crosstrack = 0.0 if agent is None or agent.crosstrack_m is None else agent.crosstrack_m
+        self.link.send(vehicle).nav_controller_output_send(
+            t["roll_deg"],
+            t["pitch_deg"],
+            heading,
+            heading,
+            min(0xFFFF, round(distance)),
+            altitude_error_m,
+            0.0,
+            crosstrack,
         )
 
 
