@@ -252,6 +252,9 @@ class Autopilot:
         obs = observation_from_telemetry(state.telemetry)
         if not np.isfinite(obs).all():
             raise ValueError("a non-finite observation")
+        Position.from_telemetry(state.telemetry)  # what the guidance and home read, too
+        if not np.isfinite(home_below(state.telemetry)).all():
+            raise ValueError("a non-finite home")
         info = {
             "target_heading_deg": float(state.telemetry["target_heading_deg"]),
             "target_altitude_ft": float(state.telemetry["target_altitude_ft"]),

@@ -9,14 +9,17 @@ streams, per vehicle:
 message              default  from
 ==================== ======== ==============================================================
 HEARTBEAT            1 Hz     fixed wing, generic autopilot; armed while airborne; custom mode
-                              MANUAL (0, no autopilot), AUTOPILOT (1, a policy flies it),
-                              PAUSED (2)
+                              MANUAL (0, no autopilot flies), AUTOPILOT (1, a policy holds its
+                              targets), PAUSED (2), and ArduPlane's AUTO (10), RTL (11),
+                              LOITER (12), GUIDED (15)
 SYS_STATUS           1 Hz     simulated sensors, all healthy
 ATTITUDE             20 Hz    the last ``State`` telemetry
 GLOBAL_POSITION_INT  5 Hz
 GPS_RAW_INT          5 Hz     a perfect 3D fix
 VFR_HUD              4 Hz
-HOME_POSITION        0.5 Hz   where the vehicle was first seen in its current episode
+HOME_POSITION        0.5 Hz   the point under the episode's start, at the terrain's elevation
+MISSION_CURRENT      1 Hz     the mission item flown (and on every item reached)
+NAV_CONTROLLER_OUTPUT 1 Hz    the guidance's distance to its point and cross-track error
 ==================== ======== ==============================================================
 
 The telemetry comes from the bridges' ``States`` publications (and a ``get`` query when a
@@ -26,16 +29,22 @@ last state. A GCS changes the rates with ``MAV_CMD_SET_MESSAGE_INTERVAL`` or
 ``REQUEST_DATA_STREAM``.
 
 QGroundControl's connect sequence is answered without timeouts: ``AUTOPILOT_VERSION``, the
-parameter protocol over :data:`PARAMETERS`, the mission protocol (``MISSION_COUNT`` 0), a NAK
-to every MAVLink FTP request (there are no files) and ``COMMAND_ACK UNSUPPORTED`` for what the
-vehicle does not do. ``DO_SET_MODE`` to custom mode PAUSED (2) pauses the aircraft on its
-bridge, to MANUAL or AUTOPILOT releases it. Target commands (``DO_CHANGE_ALTITUDE``,
+parameter protocol over :data:`PARAMETERS`, the mission protocol (:mod:`~bridge.mavlink.missions`:
+upload, download, clear, set current, ``MISSION_ITEM_REACHED``), ``TIMESYNC``, a NAK to every
+MAVLink FTP request (there are no files) and ``COMMAND_ACK UNSUPPORTED`` for what the vehicle
+does not know. ``DO_SET_MODE`` (or ``SET_MODE``) to PAUSED (2) pauses the aircraft on its
+bridge; the other modes release it and put their navigation mode (``AgentNavigate``) on the
+autopilot flying it, which :mod:`agent.navigation` flies: AUTO the uploaded mission, GUIDED a
+point (``DO_REPOSITION``, ``SET_POSITION_TARGET_GLOBAL_INT``, MAVProxy's ``guided``) then a
+circle around it, LOITER a circle where it is, RTL home and a circle over it, MANUAL nothing
+(the policy stops flying). An episode's end is announced in a ``STATUSTEXT``. Target commands (``DO_CHANGE_ALTITUDE``,
 ``DO_REPOSITION`` altitude and yaw, ``GUIDED_CHANGE_HEADING`` / ``_ALTITUDE``, and writes of
 the ``TGT_*`` parameters) become an ``AgentTarget`` put on the target key of the agent flying
 that aircraft (found from its ``AgentStatus``), acknowledged ``ACCEPTED``; values outside
 :class:`Envelope`, or an aircraft no autopilot flies, are ``DENIED`` with the reason in a
 ``STATUSTEXT``. The policy flies heading and altitude only, so speed commands
-(``DO_CHANGE_SPEED``, ``GUIDED_CHANGE_SPEED``) are denied too.
+(``DO_CHANGE_SPEED``, ``GUIDED_CHANGE_SPEED``) are denied too, as are disarming, landing and
+taking off, each with its reason.
 
 With ``--out udpin:HOST:PORT`` the adapter waits for ground stations instead, and streams to
 each address that sent it a valid MAVLink message in the last 10 s (not to whatever sends a
