@@ -37,7 +37,9 @@ bridge; the other modes release it and put their navigation mode (``AgentNavigat
 autopilot flying it, which :mod:`agent.navigation` flies: AUTO the uploaded mission, GUIDED a
 point (``DO_REPOSITION``, ``SET_POSITION_TARGET_GLOBAL_INT``, MAVProxy's ``guided``) then a
 circle around it, LOITER a circle where it is, RTL home and a circle over it, MANUAL nothing
-(the policy stops flying). An episode's end is announced in a ``STATUSTEXT``. Target commands (``DO_CHANGE_ALTITUDE``,
+(the policy stops flying). An episode's end is announced in a ``STATUSTEXT``.
+
+Target commands (``DO_CHANGE_ALTITUDE``,
 ``DO_REPOSITION`` altitude and yaw, ``GUIDED_CHANGE_HEADING`` / ``_ALTITUDE``, and writes of
 the ``TGT_*`` parameters) become an ``AgentTarget`` put on the target key of the agent flying
 that aircraft (found from its ``AgentStatus``), acknowledged ``ACCEPTED``; values outside
