@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from bridge.protocol import AgentNavigate, MissionItem, NavigationMode, check_mission
-from sim.tasks import is_finite_number
+from sim.tasks import is_finite_number, wrap_degrees
 from sim.units import M_PER_FT, north_east_m
 
 
@@ -100,7 +100,7 @@ class Position:
         if self.speed_mps < 1.0:
             return 0.0
         track = math.degrees(math.atan2(self.velocity_east_mps, self.velocity_north_mps))
-        return _wrap(track - self.heading_deg)
+        return wrap_degrees(track - self.heading_deg)
 
 
 @dataclass(frozen=True)
@@ -152,7 +152,7 @@ class Navigator:
         self._point: tuple[float, float] | None = None  # where a goto or the return flies to
         self._circle: _Circle | None = None
         self._altitude: float | None = None
-        self._guided: AgentNavigate | None = None
+        self._point_radius = 0.0  # the circle flown once there
         self._restart = False  # a new mission came in auto: begin it at the next update
 
     # -- what it is told ------------------------------------------------------------------------
@@ -224,15 +224,22 @@ class Navigator:
         if mode == "auto":
             self._begin(start, position, None)
         elif mode == "guided":
-            self._guided = command
-            self._point = (command.latitude_deg, command.longitude_deg)
-            self._leg_start = (position.latitude_deg, position.longitude_deg)
+            radius = command.radius_m or self.config.loiter_radius_m
+            self._head_for((command.latitude_deg, command.longitude_deg), position, radius)
         elif mode == "loiter":
             radius = command.radius_m or self.config.loiter_radius_m
             self._circle = _Circle(position.latitude_deg, position.longitude_deg, radius, True)
         elif mode == "rtl":
-            self._point = self.home[:2]
-            self._leg_start = (position.latitude_deg, position.longitude_deg)
+            self._return_home(position)
+
+    def _head_for(self, point: tuple[float, float], position: Position, radius_m: float) -> None:
+        """Fly straight from here to ``point``, then circle it at ``radius_m``."""
+        self._point, self._point_radius, self._circle = point, radius_m, None
+        self._leg_start = (position.latitude_deg, position.longitude_deg)
+
+    def _return_home(self, position: Position) -> None:
+        self.mode = "rtl"
+        self._head_for(self.home[:2], position, self.config.loiter_radius_m)
 
     def hold_altitude(self, altitude_ft: float) -> None:
         """Fly ``altitude_ft`` from now on, until an item or mode gives another."""
@@ -250,10 +257,7 @@ class Navigator:
             return self._loiter(position)
         guidance = self._leg(position, self._point, self.config.loiter_radius_m)
         if guidance is None:  # arrived (guided or rtl): circle the point
-            radius = self.config.loiter_radius_m
-            if self.mode == "guided" and self._guided.radius_m:
-                radius = self._guided.radius_m
-            self._circle = _Circle(*self._point, radius, True)
+            self._circle = _Circle(*self._point, self._point_radius, True)
             return self._loiter(position)
         return guidance
 
@@ -264,8 +268,7 @@ class Navigator:
             return self.update(position)
         item = self.mission[self.current]
         if item.command == "return_to_launch":
-            self.mode, self._point = "rtl", self.home[:2]
-            self._leg_start = (position.latitude_deg, position.longitude_deg)
+            self._return_home(position)
             return self.update(position)
         point = (item.latitude_deg, item.longitude_deg)
         if item.command == "waypoint":
@@ -319,8 +322,8 @@ class Navigator:
             if item.altitude_ft is not None:
                 self._altitude = item.altitude_ft
             return
-        self.current, self.mode, self._point = -1, "rtl", self.home[:2]
-        self._leg_start = (position.latitude_deg, position.longitude_deg)
+        self.current = -1
+        self._return_home(position)
 
     # -- the guidance laws ----------------------------------------------------------------------
 
@@ -364,7 +367,7 @@ class Navigator:
         if abs(radial) <= max(0.1 * circle.radius_m, 50.0):
             circle.on_circle = True
         if circle.on_circle and circle.last_bearing is not None:
-            circle.swept_deg += max(0.0, direction * _wrap(bearing - circle.last_bearing))
+            circle.swept_deg += max(0.0, direction * wrap_degrees(bearing - circle.last_bearing))
             circle.flown_s += max(0.0, position.time_s - circle.last_time)
         if circle.on_circle:
             circle.last_bearing, circle.last_time = bearing, position.time_s
@@ -377,7 +380,3 @@ class Navigator:
 
 def _bearing(north: float, east: float) -> float:
     return math.degrees(math.atan2(east, north)) % 360.0
-
-
-def _wrap(degrees: float) -> float:
-    return (degrees + 180.0) % 360.0 - 180.0

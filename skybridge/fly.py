@@ -56,6 +56,7 @@ from bridge.protocol import (
 from recordings.process import add_record_argument, recording_process, reports_recording_failure
 from sim.c172 import observation_from_telemetry
 from sim.flight import ALTITUDE_ERROR, HEADING_ERROR, Policy
+from sim.tasks import wrap_degrees
 from skybridge.console import error
 
 STATUS_HZ = 5.0
@@ -183,7 +184,7 @@ class Autopilot:
 
     def _fly_guidance(self, guidance: Guidance) -> None:
         sent = self._sent
-        heading_moved = sent is None or abs(_wrap(guidance.heading_deg - sent[0])) >= (
+        heading_moved = sent is None or abs(wrap_degrees(guidance.heading_deg - sent[0])) >= (
             HEADING_RESEND_DEG
         )
         if not heading_moved and guidance.altitude_ft == sent[1]:
@@ -358,10 +359,6 @@ class Autopilot:
             "home_longitude_deg": navigator.home[1],
             "home_altitude_ft": navigator.home[2],
         }
-
-
-def _wrap(degrees: float) -> float:
-    return (degrees + 180.0) % 360.0 - 180.0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

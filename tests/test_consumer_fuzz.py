@@ -27,12 +27,14 @@ import pytest
 from agent.policy import SHIPPED_C172_POLICY, load_policy
 from bridge.client import RemoteEnv
 from bridge.protocol import (
+    AgentNavigate,
     AgentStatus,
     AgentTarget,
     Diagnostics,
     Event,
     Keys,
     Message,
+    MissionItem,
     ProtocolError,
     State,
     States,
@@ -100,6 +102,14 @@ def valid_messages() -> dict[type[Message], Message]:
             altitude_error_ft=0.0,
             heading_error_deg=0.0,
             in_band=True,
+        ),
+        AgentNavigate: AgentNavigate(
+            mode="auto",
+            mission=[
+                MissionItem(
+                    command="waypoint", latitude_deg=47.4, longitude_deg=-122.3, altitude_ft=6000.0
+                )
+            ],
         ),
         TrainingMetrics: TrainingMetrics(
             agent="trainer",
@@ -227,6 +237,7 @@ def test_the_recorder_records_every_input_and_goes_on(lockstep, tmp_path):
         (KEYS.verb("state"), States), (KEYS.instance_verb(0, "event"), Event),
         (KEYS.verb("diagnostics"), Diagnostics), ("skybridge/agent/pilot/status", AgentStatus),
         ("skybridge/agent/trainer/metrics", TrainingMetrics),
+        ("skybridge/agent/pilot/navigate", AgentNavigate),
     ]  # fmt: skip
     path = tmp_path / "fuzzed.mcap"
     before = rss_mib()
@@ -257,6 +268,7 @@ def test_the_mavlink_adapter_counts_what_it_drops_and_streams_on(lockstep):
     plan = [
         (KEYS.verb("state"), States), (KEYS.instance_verb(0, "event"), Event),
         ("skybridge/agent/pilot/status", AgentStatus),
+        ("skybridge/agent/pilot/navigate", AgentNavigate),
     ]  # fmt: skip
     before = rss_mib()
     try:
@@ -292,9 +304,14 @@ def test_the_autopilot_counts_bad_targets_and_states_and_flies_on(hosted, router
     before = rss_mib()
     try:
         flying.start()
-        plan = [("skybridge/agent/pilot/target", AgentTarget), (KEYS.verb("state"), States)]
+        plan = [
+            ("skybridge/agent/pilot/target", AgentTarget), (KEYS.verb("state"), States),
+            ("skybridge/agent/pilot/navigate", AgentNavigate),
+        ]  # fmt: skip
         sent, invalid = feed(session, plan, "autopilot")
-        dropped = lambda: autopilot.rejected_targets + autopilot.rejected_states  # noqa: E731
+        dropped = lambda: (  # noqa: E731
+            autopilot.rejected_targets + autopilot.rejected_states + autopilot.rejected_commands
+        )
         assert wait_until(lambda: dropped() >= invalid, timeout=60)
         session.put("skybridge/agent/pilot/target", encode(AgentTarget(altitude_ft=6100.0)))
         probe = RemoteEnv("c172", BRIDGE, 0, session=session)

@@ -56,11 +56,13 @@ def ground_station(port: int):
 
 
 @contextlib.contextmanager
-def flying(router_endpoint, hosted, signing_key=None, adapter=True):
-    """A real-time bridge ``mav`` (speed 1) with two aircraft, the first flown by the shipped
-    policy, the MAVLink adapter sending to a fresh loopback port, and a ground station
-    listening there."""
-    hosted("mav", 2, speed=1.0, variant="hold-trimmed", episode_s=900.0)
+def flying(
+    router_endpoint, hosted, signing_key=None, adapter=True, count=2, speed=1.0, episode_s=900.0
+):
+    """A real-time bridge ``mav`` (``speed`` times real time) with ``count`` aircraft, the
+    first flown by the shipped policy, the MAVLink adapter sending to a fresh loopback port,
+    and a ground station listening there."""
+    hosted("mav", count, speed=speed, variant="hold-trimmed", episode_s=episode_s)
     with contextlib.ExitStack() as stack:
         session = open_session(connect=[router_endpoint])
         stack.callback(session.close)

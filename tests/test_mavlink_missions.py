@@ -7,20 +7,16 @@ from __future__ import annotations
 
 import contextlib
 import math
-import threading
 import time
 
 import numpy as np
 import pytest
 
-from agent.policy import SHIPPED_C172_POLICY, load_policy
 from bridge.mavlink import mav
 from bridge.mavlink.fleet import MODE_AUTO, MODE_GUIDED, MODE_RTL
-from bridge.session import open_session
 from sim.units import M_PER_FT, lat_lon_at, north_east_m
-from skybridge.fly import Autopilot
-from tests.bus import serving_mavlink, wait_until
-from tests.test_mavlink import command, free_udp_port, ground_station, receive
+from tests.bus import wait_until
+from tests.test_mavlink import command, flying, receive
 
 SPEED = 10.0  # times real time
 RADIUS_M = 250.0  # each waypoint's acceptance radius
@@ -28,22 +24,15 @@ RADIUS_M = 250.0  # each waypoint's acceptance radius
 
 @contextlib.contextmanager
 def mission_flight(router_endpoint, hosted):
-    """A real-time bridge at :data:`SPEED` with one aircraft flown by the shipped policy, the
-    MAVLink adapter and a ground station; GLOBAL_POSITION_INT at 50 Hz (5 Hz of sim time)."""
-    hosted("mis", 1, speed=SPEED, variant="hold-trimmed", episode_s=86_400.0)  # as `--realtime`
-    with contextlib.ExitStack() as stack:
-        session = open_session(connect=[router_endpoint])
-        stack.callback(session.close)
-        autopilot = Autopilot(session, load_policy(SHIPPED_C172_POLICY), "mis", name="ap-mis")
-        stack.callback(autopilot.close)
-        flight = threading.Thread(target=autopilot.fly_realtime, args=(None,))
-        flight.start()
-        stack.callback(flight.join, 10.0)
-        stack.callback(autopilot.stop.set)
-        port = free_udp_port()
-        gcs = ground_station(port)
-        stack.callback(gcs.close)
-        adapter = stack.enter_context(serving_mavlink(session, f"udpout:127.0.0.1:{port}"))
+    """:func:`tests.test_mavlink.flying` with one aircraft at :data:`SPEED` and no episode time
+    limit (as ``skybridge bridge --realtime``); GLOBAL_POSITION_INT at 50 Hz (5 Hz of sim
+    time)."""
+    with flying(router_endpoint, hosted, count=1, speed=SPEED, episode_s=86_400.0) as (
+        gcs,
+        adapter,
+        autopilot,
+        _,
+    ):
         receive(gcs, "HEARTBEAT", custom_mode=1, timeout=10.0)
         ack = command(
             gcs, mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 2e4
@@ -166,7 +155,6 @@ def test_a_ground_station_uploads_a_mission_and_the_policy_flies_it(router_endpo
         receive(gcs, "HEARTBEAT", custom_mode=MODE_RTL, timeout=5.0)  # the mission's last item
 
         def over_home() -> bool:
-            _lat, _lon, _ = positions[-1] if positions else (0, 0, 0)
             msg = gcs.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=1.0)
             if msg is not None:
                 positions.append((msg.lat / 1e7, msg.lon / 1e7, msg.relative_alt / 1000))
@@ -214,8 +202,6 @@ def test_every_request_a_ground_station_sends_is_answered_within_a_second(router
     """QGroundControl's connect sequence (its Vehicle / InitialConnectStateMachine) and
     MAVProxy's (its modules' first requests), and what each sends during a mission: each gets
     its answer or a refusal with the reason."""
-    from tests.test_mavlink import flying
-
     with flying(router_endpoint, hosted) as (gcs, _, _, _):
         receive(gcs, "HEARTBEAT", custom_mode=1)
         m = gcs.mav

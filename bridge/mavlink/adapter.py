@@ -114,7 +114,8 @@ class MavlinkAdapter:
         for severity, text in vehicle.notices:
             self.link.statustext(vehicle, severity, text)
         vehicle.notices.clear()
-        self.missions.announce(vehicle)
+        if self.missions.announce(vehicle):
+            self.streams.send_message(vehicle, mav.MAVLINK_MSG_ID_MISSION_CURRENT)
         self.missions.expire_uploads(vehicle, now)
 
     def _receive(self) -> None:

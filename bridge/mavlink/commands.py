@@ -22,8 +22,6 @@ import time
 from collections.abc import Mapping
 from typing import Any
 
-import msgspec
-
 from bridge.mavlink.dialect import mav
 from bridge.mavlink.envelope import Envelope
 from bridge.mavlink.fleet import (
@@ -35,14 +33,11 @@ from bridge.mavlink.fleet import (
     NAVIGATION_MODES,
     Fleet,
     Vehicle,
+    guided_command,
 )
 from bridge.mavlink.link import CommandHandler, Link, MessageHandler, Outcome
 from bridge.protocol import AgentNavigate
-from sim.units import M_PER_FT
 
-# Frames of a target altitude: relative to home, or above mean sea level.
-_RELATIVE_FRAMES = {mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
-_AMSL_FRAMES = {mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT}
 # The results counted in Link.counts.
 _COUNTED = {
     mav.MAV_RESULT_ACCEPTED: "accepted",
@@ -221,12 +216,9 @@ class Commands:
         self, vehicle: Vehicle, lat: float, lon: float, altitude_ft: float | None = None
     ) -> str | None:
         """GUIDED to a point, then circling it: the reason it cannot be, or ``None``."""
-        fields = {"mode": "guided", "latitude_deg": lat, "longitude_deg": lon}
-        if altitude_ft is not None:
-            fields["altitude_ft"] = altitude_ft
         try:
-            command = msgspec.convert(fields, AgentNavigate)  # the bus's range checks
-        except msgspec.ValidationError as exc:
+            command = guided_command(lat, lon, altitude_ft)
+        except ValueError as exc:
             return f"guided: {exc}"
         return self.fleet.navigate(vehicle, command)
 
@@ -284,14 +276,10 @@ class Commands:
     def _altitude_target(
         self, vehicle: Vehicle, altitude_m: float, frame: int, target: dict[str, float]
     ) -> str | None:
-        if frame in _RELATIVE_FRAMES:
-            if vehicle.home is None:
-                return "no home position yet"
-            altitude_ft = altitude_m / M_PER_FT + vehicle.home[2]
-        elif frame in _AMSL_FRAMES:
-            altitude_ft = altitude_m / M_PER_FT
-        else:
-            return f"altitude frame {frame}: use 0 (AMSL) or 3 (relative)"
+        try:
+            altitude_ft = vehicle.altitude_ft(altitude_m, frame)
+        except ValueError as exc:
+            return str(exc)
         target["altitude_ft"] = altitude_ft
         return self.envelope.check_altitude(altitude_ft)
 

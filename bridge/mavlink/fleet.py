@@ -17,6 +17,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import msgspec
 import zenoh
 
 from bridge.bus import BridgeError, Bus
@@ -40,6 +41,7 @@ from bridge.protocol import (
     home_below,
     payload_bytes,
 )
+from sim.units import M_PER_FT
 
 # HEARTBEAT custom_mode values. AUTO, RTL, LOITER and GUIDED are ArduPlane's numbers, so that
 # ground stations that read a fixed wing's modes from ArduPlane's table (MAVProxy's ``mode
@@ -66,6 +68,9 @@ NAVIGATION_MODES: dict[int, NavigationMode] = {
     MODE_GUIDED: "guided",
 }
 FLYING_MODES = {navigation: mode for mode, navigation in NAVIGATION_MODES.items()}
+# Frames of an altitude: relative to home, or above mean sea level.
+RELATIVE_FRAMES = {mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
+AMSL_FRAMES = {mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT}
 AGENT_LOST_S = 3.0  # an autopilot silent this long no longer flies its aircraft
 TELEMETRY_RETRY_S = 1.0  # a vehicle whose bridge did not answer its get asks again this often
 # The telemetry the streamed messages are made of, and the values their fields carry: a
@@ -100,6 +105,21 @@ TELEMETRY_RANGES: dict[str, tuple[float, float]] = {
 Rejector = Callable[[str, Exception], None]  # what could not be used (a key), and why
 
 
+class FrameError(ValueError):
+    """An altitude frame that is neither above mean sea level nor relative to home."""
+
+
+def guided_command(
+    latitude_deg: float, longitude_deg: float, altitude_ft: float | None = None
+) -> AgentNavigate:
+    """GUIDED to a point (then circling it), checked as the bus checks it: ``ValueError``
+    (msgspec's ``ValidationError``) for a point or altitude out of range."""
+    fields = {"mode": "guided", "latitude_deg": latitude_deg, "longitude_deg": longitude_deg}
+    if altitude_ft is not None:
+        fields["altitude_ft"] = altitude_ft
+    return msgspec.convert(fields, AgentNavigate)
+
+
 def check_telemetry(telemetry: Mapping[str, Any]) -> str | None:
     """The reason ``telemetry`` cannot make a vehicle's messages, or ``None``."""
     for name, (low, high) in TELEMETRY_RANGES.items():
@@ -130,6 +150,18 @@ class Vehicle:
     reached: list[int] = field(default_factory=list)  # mission items reached, to announce
     reached_seen: int = 0  # the autopilot's count of items reached, as last announced
     upload: Any = None  # a mission upload under way (bridge.mavlink.missions)
+
+    def altitude_ft(self, altitude_m: float, frame: int) -> float:
+        """An altitude in MAVLink ``frame`` as feet above mean sea level: :class:`FrameError`
+        for a frame neither AMSL nor relative, ``ValueError`` for a relative one before home
+        is known."""
+        if frame in RELATIVE_FRAMES:
+            if self.home is None:
+                raise ValueError("no home position yet")
+            return altitude_m / M_PER_FT + self.home[2]
+        if frame in AMSL_FRAMES:
+            return altitude_m / M_PER_FT
+        raise FrameError(f"altitude frame {frame}: use 0 or 5 (AMSL), 3 or 6 (relative)")
 
     def update(self, telemetry: dict[str, Any], episode: int | None = None) -> None:
         """Take ``telemetry`` (of ``episode``, if known); raise ``ValueError``, keeping the

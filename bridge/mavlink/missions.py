@@ -28,7 +28,7 @@ from typing import Any
 import msgspec
 
 from bridge.mavlink.dialect import mav
-from bridge.mavlink.fleet import Fleet, Vehicle
+from bridge.mavlink.fleet import Fleet, FrameError, Vehicle, guided_command
 from bridge.mavlink.link import Link, MessageHandler
 from bridge.protocol import (
     MAX_MISSION_ITEMS,
@@ -39,8 +39,6 @@ from bridge.protocol import (
 from sim.units import M_PER_FT
 
 UPLOAD_TIMEOUT_S = 5.0  # an upload whose next item does not come in this long is dropped
-_AMSL = {mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT}
-_RELATIVE = {mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
 _NAV_COMMANDS = {
     mav.MAV_CMD_NAV_WAYPOINT: "waypoint",
     mav.MAV_CMD_NAV_LOITER_UNLIM: "loiter_unlimited",
@@ -143,16 +141,8 @@ class Missions:
         """A MAVLink item (frame, command, params 1-4, position) of the vehicle's mission."""
         if seq == 0:
             lat, lon, alt_ft = vehicle.home or (0.0, 0.0, 0.0)
-            return (
-                mav.MAV_FRAME_GLOBAL,
-                mav.MAV_CMD_NAV_WAYPOINT,
-                (0, 0, 0, 0),
-                (
-                    lat,
-                    lon,
-                    alt_ft * M_PER_FT,
-                ),
-            )
+            home = (lat, lon, alt_ft * M_PER_FT)
+            return mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_NAV_WAYPOINT, (0, 0, 0, 0), home
         item = mission[seq - 1]
         command = _COMMAND_IDS[item.command]
         if item.command == "jump":
@@ -166,15 +156,9 @@ class Missions:
         else:
             first = item.turns or item.time_s or 0.0
             params = (first, 0.0, radius if item.clockwise else -radius, math.nan)
-        alt_m = math.nan if item.altitude_ft is None else item.altitude_ft * M_PER_FT
-        lat = item.latitude_deg or 0.0
-        lon = item.longitude_deg or 0.0
-        return (
-            mav.MAV_FRAME_GLOBAL,
-            command,
-            params,
-            (lat, lon, 0.0 if math.isnan(alt_m) else alt_m),
-        )
+        alt_m = 0.0 if item.altitude_ft is None else item.altitude_ft * M_PER_FT
+        position = (item.latitude_deg or 0.0, item.longitude_deg or 0.0, alt_m)
+        return mav.MAV_FRAME_GLOBAL, command, params, position
 
     # -- upload ---------------------------------------------------------------------------------
 
@@ -253,7 +237,7 @@ class Missions:
             return _item(command="jump", jump_to=int(msg.param1) - 1, repeat=int(msg.param2))
         if msg.command == mav.MAV_CMD_DO_CHANGE_ALTITUDE:
             frame = int(msg.param2)
-            altitude = self._altitude_ft(vehicle, msg.param1, frame)
+            altitude = _altitude_ft(vehicle, msg.param1, frame)
             return _item(command="change_altitude", altitude_ft=altitude)
         if name is None:
             raise MissionError(mav.MAV_MISSION_UNSUPPORTED, f"command {msg.command} is not flown")
@@ -262,7 +246,7 @@ class Missions:
         lat, lon = _position(msg)
         fields: dict[str, Any] = {"latitude_deg": lat, "longitude_deg": lon}
         if math.isfinite(msg.z):
-            fields["altitude_ft"] = self._altitude_ft(vehicle, msg.z, msg.frame)
+            fields["altitude_ft"] = _altitude_ft(vehicle, msg.z, msg.frame)
         if name == "waypoint":
             if msg.param2 > 0:
                 fields["radius_m"] = msg.param2
@@ -276,34 +260,13 @@ class Missions:
                 fields["time_s"] = msg.param1
         return _item(command=name, **fields)
 
-    def _altitude_ft(self, vehicle: Vehicle, altitude_m: float, frame: int) -> float:
-        if frame in _RELATIVE:
-            if vehicle.home is None:
-                raise MissionError(mav.MAV_MISSION_DENIED, "no home position yet")
-            return altitude_m / M_PER_FT + vehicle.home[2]
-        if frame in _AMSL:
-            return altitude_m / M_PER_FT
-        raise MissionError(
-            mav.MAV_MISSION_UNSUPPORTED_FRAME, f"frame {frame}: use global or relative altitude"
-        )
-
     def _goto(self, vehicle: Vehicle, msg: Any) -> None:
         try:
-            lat, lon = _position(msg)
-            altitude = self._altitude_ft(vehicle, msg.z, msg.frame)
-            command = msgspec.convert(
-                {
-                    "mode": "guided",
-                    "latitude_deg": lat,
-                    "longitude_deg": lon,
-                    "altitude_ft": altitude,
-                },
-                AgentNavigate,
-            )
+            command = guided_command(*_position(msg), _altitude_ft(vehicle, msg.z, msg.frame))
         except MissionError as exc:
             self._ack(vehicle, msg, exc.result, f"guided: {exc}")
             return
-        except msgspec.ValidationError as exc:
+        except ValueError as exc:  # out of range
             self._ack(vehicle, msg, mav.MAV_MISSION_INVALID, f"guided: {exc}")
             return
         reason = self.fleet.navigate(vehicle, command)
@@ -333,17 +296,14 @@ class Missions:
             return
         self.link.send(vehicle).mission_current_send(msg.seq)
 
-    def announce(self, vehicle: Vehicle) -> None:
+    def announce(self, vehicle: Vehicle) -> bool:
         """``MISSION_ITEM_REACHED`` for each item the autopilot reached since the last call,
-        in order, and then ``MISSION_CURRENT``."""
-        if not vehicle.reached:
-            return
+        in order; True if there were any (the item flown has changed)."""
         for index in vehicle.reached:
             self.link.send(vehicle).mission_item_reached_send(index + 1)
+        announced = bool(vehicle.reached)
         vehicle.reached.clear()
-        agent = self.fleet.agent_of(vehicle)
-        if agent is not None:
-            self.link.send(vehicle).mission_current_send(max(0, agent.mission_current + 1))
+        return announced
 
     def _ack(self, vehicle: Vehicle, msg: Any, result: int, reason: str | None) -> None:
         self.link.send(vehicle).mission_ack_send(
@@ -351,6 +311,16 @@ class Missions:
         )
         if reason is not None:
             self.link.statustext(vehicle, mav.MAV_SEVERITY_WARNING, reason)
+
+
+def _altitude_ft(vehicle: Vehicle, altitude_m: float, frame: int) -> float:
+    """:meth:`Vehicle.altitude_ft`, its refusals as :class:`MissionError`."""
+    try:
+        return vehicle.altitude_ft(altitude_m, frame)
+    except FrameError as exc:
+        raise MissionError(mav.MAV_MISSION_UNSUPPORTED_FRAME, str(exc)) from None
+    except ValueError as exc:
+        raise MissionError(mav.MAV_MISSION_DENIED, str(exc)) from None
 
 
 def _position(msg: Any) -> tuple[float, float]:
