@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 NODE_CLIENT := $(VENV)/node
 NODE_STAMP := $(NODE_CLIENT)/.installed
 
-.PHONY: demo test lint format bench policy swarm-policies drone-policies clean
+.PHONY: demo test lint format bench mavproxy-mission policy swarm-policies drone-policies clean
 
 # The Quickstart: the whole stack (`skybridge up`) for the four-minute mission at 4x real
 # time, about a minute of wall clock; then everything stops in order.
@@ -37,6 +37,12 @@ bench: $(STAMP)
 	$(BIN)/python bench/drone.py
 	$(BIN)/python bench/scaleout.py
 	$(BIN)/python bench/soak.py
+
+# MAVProxy itself uploads a mission and flies it in AUTO (pyproject's mavproxy extra: it pulls
+# OpenCV, about 1 GB, so only this target installs it).
+mavproxy-mission: $(STAMP)
+	$(BIN)/pip install -e '.[mavproxy]'
+	$(BIN)/python bench/mavproxy_mission.py
 
 # The shipped policy: PPO, seed 0, a residual on the PID baseline's set-points, on three target
 # steps in four-minute episodes from the seed task's start (deterministic on one machine: the

@@ -12,9 +12,12 @@ tangent's course plus ``asin(radial error / L1)``, each correction capped at
 ``max_intercept_deg`` (ArduPlane caps its ``Nu1`` at 45 deg), and the course becomes a heading
 by taking off the wind's drift (the angle between the ground track and the heading).
 
-A waypoint is reached inside its acceptance radius, or on crossing the line through it square
-to its leg (ArduPlane's "passed waypoint"), and the next leg starts from it. Loiters count
-their turns and time from the moment the aircraft is on the circle. At the end of the mission
+A waypoint is reached on crossing the line through it square to its leg (ArduPlane's "passed
+waypoint"), or, anticipating the turn onto the next leg, inside ``min(radius, L1)`` scaled by the
+turn's angle over 90 deg (ArduPlane's turn distance); the next leg starts from it. Loiters count
+their turns and time from the moment the aircraft is on the circle, and are left for a
+waypoint when the aircraft heads for it (ArduPlane's loiter exit): a leg then starts on course
+rather than with a turn wider than the leg is long. At the end of the mission
 the navigator returns home (ArduPlane's "mission complete, RTL"). Altitude targets change at
 the start of each leg to its waypoint's altitude; the policy's reference governor releases the
 change at its climb or descent rate.
@@ -44,6 +47,7 @@ class GuidanceConfig:
     l1_period_s: float = 30.0
     l1_damping: float = 0.75
     max_intercept_deg: float = 45.0
+    loiter_exit_deg: float = 10.0  # a loiter is left for a waypoint heading this close to it
     waypoint_radius_m: float = 200.0
     loiter_radius_m: float = 1000.0
     min_speed_mps: float = 20.0  # the floor of L1's speed, so that L1 never shrinks to 0
@@ -273,7 +277,7 @@ class Navigator:
         point = (item.latitude_deg, item.longitude_deg)
         if item.command == "waypoint":
             radius = item.radius_m or self.config.waypoint_radius_m
-            guidance = self._leg(position, point, radius)
+            guidance = self._leg(position, point, self._acceptance_m(radius, point, position))
             if guidance is not None:
                 return guidance
             self._reach(self.current)
@@ -287,50 +291,93 @@ class Navigator:
         done = (item.command == "loiter_turns" and circle.swept_deg >= 360.0 * item.turns) or (
             item.command == "loiter_time" and circle.flown_s >= item.time_s
         )
-        if done:
+        if done and self._heads_for_next(position):
             self._reach(self.current)
             self._circle = None
             self._begin(self.current + 1, position, None)
             return self.update(position)
         return guidance
 
+    def _acceptance_m(
+        self, radius_m: float, point: tuple[float, float], position: Position
+    ) -> float:
+        """Turn anticipation, as ArduPlane's ``AP_L1_Control::turn_distance``: the waypoint is
+        reached ``min(radius, L1)`` before it ahead of a turn of 90 deg or more onto the next
+        leg, in proportion for a shallower one (a waypoint flown straight through is reached on
+        passing its line). A next item that is not a waypoint counts as a full turn."""
+        distance = min(radius_m, self.config.l1_m(position.speed_mps))
+        after = self._next_waypoint()
+        if after is None:
+            return distance
+        course_in = _bearing(*north_east_m(*self._leg_start, *point))
+        course_out = _bearing(*north_east_m(*point, after.latitude_deg, after.longitude_deg))
+        return distance * min(1.0, abs(wrap_degrees(course_out - course_in)) / 90.0)
+
+    def _heads_for_next(self, position: Position) -> bool:
+        """Whether the ground track points within ``loiter_exit_deg`` of the next waypoint
+        (True when the next item is no waypoint)."""
+        after = self._next_waypoint()
+        if after is None:
+            return True
+        here = (position.latitude_deg, position.longitude_deg)
+        bearing = _bearing(*north_east_m(*here, after.latitude_deg, after.longitude_deg))
+        track = position.heading_deg + position.drift_deg
+        return abs(wrap_degrees(bearing - track)) <= self.config.loiter_exit_deg
+
+    def _next_waypoint(self) -> MissionItem | None:
+        """The item flown after the current one, if it is a waypoint (through the DO items,
+        spending none of the jumps' repeats)."""
+        following, _ = self._walk(self.current + 1, dict(self._jumps))
+        if following < len(self.mission) and self.mission[following].command == "waypoint":
+            return self.mission[following]
+        return None
+
     def _reach(self, index: int) -> None:
         self.reached += 1
         self.last_reached = index
 
-    def _begin(self, index: int, position: Position, leg_start: tuple[float, float] | None) -> None:
-        """Start the mission's item ``index``: its DO items take effect on the way, and after
-        the last item the aircraft returns home."""
-        for _ in range(len(self.mission) * 2 + 1):  # a loop of DO items ends, too
+    def _walk(self, index: int, jumps: dict[int, int]) -> tuple[int, float | None]:
+        """From item ``index`` through the DO items to the next item that flies (the mission's
+        length after the last): its index and the altitude the DO items on the way set.
+        ``jumps`` (item -> repeats left) is spent on the way; a loop of DO items ends, too."""
+        altitude = None
+        for _ in range(len(self.mission) * 2 + 1):
             if index >= len(self.mission):
                 break
             item = self.mission[index]
             if item.command == "jump":
-                left = self._jumps.setdefault(index, item.repeat)
-                if left == 0:
-                    index += 1
-                    continue
-                self._jumps[index] = left - 1 if left > 0 else left
-                index = item.jump_to
-                continue
-            if item.command == "change_altitude":
-                self._altitude = item.altitude_ft
-                index += 1
-                continue
-            self.current, self._circle = index, None
-            self._leg_start = leg_start or (position.latitude_deg, position.longitude_deg)
-            if item.altitude_ft is not None:
-                self._altitude = item.altitude_ft
+                left = jumps.setdefault(index, item.repeat)
+                jumps[index] = left - 1 if left > 0 else left
+                index = index + 1 if left == 0 else item.jump_to
+            elif item.command == "change_altitude":
+                altitude, index = item.altitude_ft, index + 1
+            else:
+                return index, altitude
+        return len(self.mission), altitude
+
+    def _begin(self, index: int, position: Position, leg_start: tuple[float, float] | None) -> None:
+        """Start the mission's item ``index``: its DO items take effect on the way, and after
+        the last item the aircraft returns home."""
+        index, altitude = self._walk(index, self._jumps)
+        if altitude is not None:
+            self._altitude = altitude
+        if index >= len(self.mission):
+            self.current = -1
+            self._return_home(position)
             return
-        self.current = -1
-        self._return_home(position)
+        item = self.mission[index]
+        self.current, self._circle = index, None
+        self._leg_start = leg_start or (position.latitude_deg, position.longitude_deg)
+        if item.altitude_ft is not None:
+            self._altitude = item.altitude_ft
 
     # -- the guidance laws ----------------------------------------------------------------------
 
     def _leg(
         self, position: Position, point: tuple[float, float], radius_m: float
     ) -> Guidance | None:
-        """L1 along the leg from its start to ``point``; ``None`` once the point is reached."""
+        """L1 along the leg from its start to ``point``; ``None`` once the point is reached:
+        within ``radius_m`` of it, or past the line through it square to the leg."""
         north, east = north_east_m(*point, position.latitude_deg, position.longitude_deg)
         distance = math.hypot(north, east)  # the aircraft, from the point
         start_n, start_e = north_east_m(*point, *self._leg_start)

@@ -68,6 +68,8 @@ class PIDAutopilot:
     per-episode state.
     """
 
+    name = "pid"  # what an autopilot flying it reports (skybridge.fly)
+
     def __init__(self, gains: PIDGains | None = None, agent_hz: float = 10.0) -> None:
         self.gains = gains or PIDGains()
         self.dt = 1.0 / agent_hz

@@ -4,8 +4,10 @@ or any SITL vehicle).
 It listens on ``--connect`` (``udpin:0.0.0.0:14550`` by default, where ``skybridge mavlink``
 sends), answers as a GCS (system 255, component 190, a heartbeat every second), reads each
 vehicle's targets through the parameter protocol and shows one row per vehicle: mode and armed
-state, attitude, position, airspeed, climb, targets and link quality (heartbeats heard and the
-share of messages lost, from the gaps in MAVLink sequence numbers).
+state, attitude, position, airspeed, climb, targets, the mission (the item flown of how many,
+the distance to the guidance's point and the cross-track error, from MISSION_CURRENT and
+NAV_CONTROLLER_OUTPUT) and link quality (heartbeats heard and the share of messages lost, from
+the gaps in MAVLink sequence numbers).
 
 ``--once`` waits until every vehicle heard has reported everything, prints one table (or with
 ``--json`` one JSON object ``{"vehicles": [...]}``) and exits: 0, or 1 when no vehicle was
@@ -35,7 +37,14 @@ from skybridge.console import error
 DEFAULT_CONNECT = "udpin:0.0.0.0:14550"
 GCS_SYSTEM, GCS_COMPONENT = 255, mav.MAV_COMP_ID_MISSIONPLANNER
 PARAM_REFRESH_S = 2.0
-_NEEDED = ("HEARTBEAT", "ATTITUDE", "GLOBAL_POSITION_INT", "VFR_HUD")
+_NEEDED = (
+    "HEARTBEAT",
+    "ATTITUDE",
+    "GLOBAL_POSITION_INT",
+    "VFR_HUD",
+    "MISSION_CURRENT",
+    "NAV_CONTROLLER_OUTPUT",
+)
 
 
 @dataclass
@@ -75,6 +84,7 @@ class Track:
         m = self.messages
         heartbeat, attitude = m.get("HEARTBEAT"), m.get("ATTITUDE")
         position, hud = m.get("GLOBAL_POSITION_INT"), m.get("VFR_HUD")
+        current, nav = m.get("MISSION_CURRENT"), m.get("NAV_CONTROLLER_OUTPUT")
         total = self.received + self.lost
         return {
             "sysid": self.sysid,
@@ -98,6 +108,12 @@ class Track:
             "autopilot_engaged": None
             if "AP_ENGAGED" not in self.params
             else self.params["AP_ENGAGED"] > 0.5,
+            "mission": {
+                "current": None if current is None else current.seq,
+                "items": None if current is None else current.total,
+                "distance_m": None if nav is None else nav.wp_dist,
+                "crosstrack_m": None if nav is None else nav.xtrack_error,
+            },
             "link": {
                 "heartbeats": self.heartbeats,
                 "messages": self.received,
@@ -173,11 +189,12 @@ def table(records: list[dict[str, Any]]) -> Table:
     grid = Table(title="skybridge monitor", expand=False)
     for column in (
         "sys", "mode", "armed", "roll", "pitch", "hdg", "lat", "lon", "alt ft", "kt",
-        "fpm", "thr %", "tgt hdg", "tgt alt", "hb", "loss %",
+        "fpm", "thr %", "tgt hdg", "tgt alt", "wp", "wp m", "xtrk m", "hb", "loss %",
     ):  # fmt: skip
         grid.add_column(column, justify="right")
     for r in records:
-        link = r["link"]
+        link, mission = r["link"], r["mission"]
+        item = "-" if mission["current"] is None else f"{mission['current']}/{mission['items']}"
         grid.add_row(
             str(r["sysid"]),
             _fmt(r["mode"]),
@@ -193,6 +210,9 @@ def table(records: list[dict[str, Any]]) -> Table:
             _fmt(r["throttle_pct"]),
             _fmt(r["target_heading_deg"]),
             _fmt(r["target_altitude_ft"]),
+            item,
+            _fmt(mission["distance_m"]),
+            _fmt(mission["crosstrack_m"]),
             str(link["heartbeats"]),
             _fmt(link["loss_pct"], ".1f"),
         )

@@ -33,6 +33,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
+from bridge.mavlink import MODE_AUTOPILOT
 from bridge.protocol import AgentKeys, AgentStatus, Keys, ServiceKeys, States, decode
 from bridge.sims import parse_sim
 from recordings.reader import iter_messages, open_recording
@@ -372,7 +373,7 @@ def signed_heartbeat_from_vehicle(port: int, timeout: float = 20.0):
                 gcs.setup_signing(KEY, sign_outgoing=True)  # pymavlink has switched to v2
             gcs.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
             msg = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
-            if msg is not None and msg.get_signed() and msg.custom_mode == 1:
+            if msg is not None and msg.get_signed() and msg.custom_mode == MODE_AUTOPILOT:
                 return msg
         raise AssertionError(f"no signed HEARTBEAT of a flown vehicle within {timeout} s")
     finally:

@@ -223,10 +223,11 @@ def test_answers_the_qgroundcontrol_connect_sequence(router_endpoint, hosted):
         assert ack.get_srcSystem() == 2
         assert "no autopilot" in receive(gcs, "STATUSTEXT").text
         # DO_SET_MODE PAUSED pauses the aircraft on its bridge; AUTOPILOT releases it.
-        ack = command(gcs, mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 2)
+        flag = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        ack = command(gcs, mav.MAV_CMD_DO_SET_MODE, flag, MODE_PAUSED)
         assert ack.result == mav.MAV_RESULT_ACCEPTED
         receive(gcs, "HEARTBEAT", custom_mode=MODE_PAUSED)
-        ack = command(gcs, mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 1)
+        ack = command(gcs, mav.MAV_CMD_DO_SET_MODE, flag, MODE_AUTOPILOT)
         assert ack.result == mav.MAV_RESULT_ACCEPTED
         receive(gcs, "HEARTBEAT", custom_mode=MODE_AUTOPILOT)
         assert vehicle.counts["denied"] == 7
@@ -372,6 +373,7 @@ def test_monitor_once_json_reports_the_vehicle(router_endpoint, hosted):
         assert vehicle["target_altitude_ft"] == pytest.approx(6000.0)
         assert vehicle["target_heading_deg"] == pytest.approx(164.0)
         assert 50.0 < vehicle["airspeed_kts"] < 150.0
+        assert vehicle["mission"] == {"current": 0, "items": 0, "distance_m": 0, "crosstrack_m": 0}
         assert vehicle["link"]["heartbeats"] >= 1
         assert 0.0 <= vehicle["link"]["loss_pct"] <= 5.0
         screen = Console(file=io.StringIO(), width=200)

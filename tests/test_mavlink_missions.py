@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from bridge.mavlink import mav
-from bridge.mavlink.fleet import MODE_AUTO, MODE_GUIDED, MODE_RTL
+from bridge.mavlink.fleet import MODE_AUTO, MODE_AUTOPILOT, MODE_GUIDED, MODE_RTL
 from sim.units import M_PER_FT, lat_lon_at, north_east_m
+from skybridge.monitor import Track
 from tests.bus import wait_until
 from tests.test_mavlink import command, flying, receive
 
@@ -33,7 +34,7 @@ def mission_flight(router_endpoint, hosted):
         autopilot,
         _,
     ):
-        receive(gcs, "HEARTBEAT", custom_mode=1, timeout=10.0)
+        receive(gcs, "HEARTBEAT", custom_mode=MODE_AUTOPILOT, timeout=10.0)
         ack = command(
             gcs, mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 2e4
         )
@@ -113,6 +114,22 @@ def test_a_ground_station_uploads_a_mission_and_the_policy_flies_it(router_endpo
         assert receive(gcs, "COMMAND_ACK", command=mav.MAV_CMD_DO_SET_MODE).result == 0
         receive(gcs, "HEARTBEAT", custom_mode=MODE_AUTO)
 
+        # What `skybridge monitor` shows of it: item 1 of 6 (MISSION_CURRENT's total leaves
+        # home out), its distance and cross-track.
+        track = Track(1)
+        while (
+            "NAV_CONTROLLER_OUTPUT" not in track.messages or "MISSION_CURRENT" not in track.messages
+        ):
+            msg = gcs.recv_match(
+                type=["MISSION_CURRENT", "NAV_CONTROLLER_OUTPUT"], blocking=True, timeout=3.0
+            )
+            assert msg is not None
+            track.hear(msg, time.monotonic())
+        shown = track.record(time.monotonic())["mission"]
+        assert (shown["current"], shown["items"]) == (1, len(items) - 1)
+        assert RADIUS_M < shown["distance_m"] < 3100.0  # on the way to waypoint 1, 3 km out
+        assert abs(shown["crosstrack_m"]) < 200.0
+
         targets = wps
         positions: list[tuple[float, float, float]] = []  # lat, lon, relative alt (m)
         reached: list[int] = []
@@ -154,24 +171,29 @@ def test_a_ground_station_uploads_a_mission_and_the_policy_flies_it(router_endpo
         assert rms < 60.0
         receive(gcs, "HEARTBEAT", custom_mode=MODE_RTL, timeout=5.0)  # the mission's last item
 
-        def over_home() -> bool:
-            msg = gcs.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=1.0)
-            if msg is not None:
-                positions.append((msg.lat / 1e7, msg.lon / 1e7, msg.relative_alt / 1000))
-            return math.hypot(*north_east_m(home_lat, home_lon, *positions[-1][:2])) < 1300.0
+        def circles_home() -> None:
+            """Home within 90 s of wall clock, then a minute of sim time inside the loiter's
+            ring around it."""
 
-        assert wait_until(over_home, timeout=90.0, interval=0.0)
-        # Around home: a minute of sim time inside the loiter's ring.
-        circling = []
-        end = time.monotonic() + 60.0 / SPEED
-        while time.monotonic() < end:
-            msg = gcs.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=1.0)
-            if msg is not None:
-                circling.append(
-                    math.hypot(*north_east_m(home_lat, home_lon, msg.lat / 1e7, msg.lon / 1e7))
-                )
-        assert 500.0 < np.median(circling) < 1300.0
-        assert max(circling) < 1500.0
+            def over_home() -> bool:
+                msg = gcs.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=1.0)
+                if msg is not None:
+                    positions.append((msg.lat / 1e7, msg.lon / 1e7, msg.relative_alt / 1000))
+                return math.hypot(*north_east_m(home_lat, home_lon, *positions[-1][:2])) < 1300.0
+
+            assert wait_until(over_home, timeout=90.0, interval=0.0)
+            circling = []
+            end = time.monotonic() + 60.0 / SPEED
+            while time.monotonic() < end:
+                msg = gcs.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=1.0)
+                if msg is not None:
+                    circling.append(
+                        math.hypot(*north_east_m(home_lat, home_lon, msg.lat / 1e7, msg.lon / 1e7))
+                    )
+            assert 500.0 < np.median(circling) < 1300.0
+            assert max(circling) < 1500.0
+
+        circles_home()
         # GUIDED: MAVProxy's "guided LAT LON ALT" (a MISSION_ITEM_INT with current 2) 5 km
         # away ends in a circle around it.
         goto = lat_lon_at(home_lat, home_lon, -5000.0, 0.0)
@@ -194,6 +216,11 @@ def test_a_ground_station_uploads_a_mission_and_the_policy_flies_it(router_endpo
         assert distances[0] > 4000.0
         assert min(distances[-300:]) > 500.0
         assert max(distances[-300:]) < 1500.0
+        # RTL from there (MAVProxy's "rtl"): back over home.
+        ack = command(gcs, mav.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+        assert ack.result == mav.MAV_RESULT_ACCEPTED
+        receive(gcs, "HEARTBEAT", custom_mode=MODE_RTL)
+        circles_home()
         assert adapter.counts["bad"] == 0
         assert autopilot.rejected_commands == 0
 
@@ -203,7 +230,7 @@ def test_every_request_a_ground_station_sends_is_answered_within_a_second(router
     MAVProxy's (its modules' first requests), and what each sends during a mission: each gets
     its answer or a refusal with the reason."""
     with flying(router_endpoint, hosted) as (gcs, _, _, _):
-        receive(gcs, "HEARTBEAT", custom_mode=1)
+        receive(gcs, "HEARTBEAT", custom_mode=MODE_AUTOPILOT)
         m = gcs.mav
         nan = math.nan
 
@@ -286,7 +313,7 @@ def test_every_request_a_ground_station_sends_is_answered_within_a_second(router
                 ("POSITION_TARGET_GLOBAL_INT", {"lat_int": far[0]}),
             ),
             ("MANUAL", lambda: m.set_mode_send(1, 1, 0), ack(176, 0)),
-            ("hold", lambda: m.set_mode_send(1, 1, 1), ack(176, 0)),
+            ("hold", lambda: m.set_mode_send(1, 1, MODE_AUTOPILOT), ack(176, 0)),
         ]
         for name, send, (kind, fields) in requests:
             while gcs.recv_match(blocking=False) is not None:
@@ -295,4 +322,4 @@ def test_every_request_a_ground_station_sends_is_answered_within_a_second(router
             send()
             reply = receive(gcs, kind, timeout=1.0, system=1, **fields)
             print(f"{name}: {reply.get_type()} in {1000 * (time.monotonic() - sent):.0f} ms")
-        receive(gcs, "HEARTBEAT", custom_mode=1)  # the autopilot holds its targets again
+        receive(gcs, "HEARTBEAT", custom_mode=MODE_AUTOPILOT)  # it holds its targets again

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from bridge.embedded import embedded_router
-from bridge.mavlink import mav, mavutil
+from bridge.mavlink import MODE_AUTOPILOT, mav, mavutil
 from recordings.inspect import inspect_recording
 from recordings.reader import iter_messages, open_recording
 from sim.units import M_PER_FT
@@ -222,7 +222,9 @@ def test_sigint_stops_everything_in_order_and_finishes_the_recording(tmp_path):
         flying = False  # the autopilot's status reached the adapter: its HEARTBEAT says so
         while not flying and process.poll() is None and time.monotonic() < deadline:
             clients.poll()
-            flying = any(m.custom_mode == 1 for m in clients.received.get("HEARTBEAT", []))
+            flying = any(
+                m.custom_mode == MODE_AUTOPILOT for m in clients.received.get("HEARTBEAT", [])
+            )
             time.sleep(0.05)
         assert flying, process.stderr.read() if process.poll() is not None else "not flying"
         time.sleep(1.0)

@@ -43,11 +43,11 @@ from bridge.protocol import (
 )
 from sim.units import M_PER_FT
 
-# HEARTBEAT custom_mode values. AUTO, RTL, LOITER and GUIDED are ArduPlane's numbers, so that
-# ground stations that read a fixed wing's modes from ArduPlane's table (MAVProxy's ``mode
-# auto``) name and send them; 1 (the policy holds its targets) and 2 (paused) are this
-# adapter's own (ArduPlane's CIRCLE and STABILIZE numbers).
-MODE_MANUAL, MODE_AUTOPILOT, MODE_PAUSED = 0, 1, 2
+# HEARTBEAT custom_mode values, ArduPlane's numbers, so that ground stations that read a fixed
+# wing's modes from ArduPlane's table (MAVProxy's ``mode auto``) name and send them: the policy
+# holding its heading and altitude targets is ArduPlane's CRUISE. Paused has no ArduPlane mode:
+# its number lies outside the table (MAVProxy shows "Mode(100)").
+MODE_MANUAL, MODE_AUTOPILOT, MODE_PAUSED = 0, 7, 100
 MODE_AUTO, MODE_RTL, MODE_LOITER, MODE_GUIDED = 10, 11, 12, 15
 MODE_NAMES = {
     MODE_MANUAL: "manual",
