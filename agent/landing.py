@@ -9,6 +9,7 @@ policy. Each drone flies its first episode only (until landed, crashed or the ti
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -41,10 +42,12 @@ def evaluate_landing(
     episodes: int = 1000,
     first_seed: int = 0,
     deterministic: bool = True,
+    on_progress: Callable[[int, int], None] | None = None,
     **options: Any,
 ) -> LandingReport:
     """Fly ``policy`` (anything with ``act(obs_batch, deterministic)``) for ``episodes`` seeded
-    episodes; ``options`` go to the env (``random_spawn``, ``max_steps``)."""
+    episodes; ``options`` go to the env (``random_spawn``, ``max_steps``). ``on_progress(ended,
+    episodes)`` hears of the start and of every step that ended some."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     envs = DroneVectorEnv(episodes, **options)
@@ -53,6 +56,8 @@ def evaluate_landing(
     steps = np.zeros(episodes, dtype=np.int64)
     fuel = np.zeros(episodes)
     flying = np.ones(episodes, dtype=bool)
+    if on_progress is not None:
+        on_progress(0, episodes)
     while flying.any():
         actions = np.asarray(policy.act(obs, deterministic=deterministic))
         obs, _, terminated, truncated, _ = envs.step(actions)
@@ -61,6 +66,8 @@ def evaluate_landing(
         steps[ended] = envs.batch.steps[ended]
         fuel[ended] = envs.batch.fuel[ended]
         flying &= ~ended
+        if on_progress is not None and ended.any():
+            on_progress(episodes - int(flying.sum()), episodes)
     landed = reason == REASONS.index("landed")
 
     def pct(name: str) -> float:

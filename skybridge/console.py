@@ -1,11 +1,15 @@
 """How every command ends badly: one red line on stderr, exit status 2 for bad input and 1 for
-a service that failed while it ran (so a container's restart policy sees it)."""
+a service that failed while it ran (so a container's restart policy sees it); and how a long
+one shows its progress."""
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable, Iterator
 from typing import Protocol
 
 from rich.console import Console
+from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeRemainingColumn
 
 EXIT_FAILED, EXIT_BAD_INPUT = 1, 2
 
@@ -45,3 +49,13 @@ def serve_until_stopped(console: Console, name: str, what: str, service: Service
         return failed(console, f"{name}: the {what} stopped: {type(exc).__name__}: {exc}")
     console.print(f"{name}: " + ", ".join(f"{v} {k}" for k, v in service.counts.items()))
     return 0
+
+
+@contextlib.contextmanager
+def progress_bar(console: Console, description: str) -> Iterator[Callable[[int, int], None]]:
+    """A progress bar on ``console`` while the block works, gone when it is done; yields the
+    ``on_progress(done, total)`` to give the work."""
+    columns = (TextColumn(description), BarColumn(), TaskProgressColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=console, transient=True) as progress:
+        task = progress.add_task(description, total=None)
+        yield lambda done, total: progress.update(task, completed=done, total=total)

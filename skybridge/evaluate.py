@@ -26,7 +26,7 @@ from bridge.protocol import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT
 from bridge.session import open_session
 from recordings.process import RecordingFailed, recording_process, reports_recording_failure
 from sim.animation import save_gif
-from skybridge.console import error
+from skybridge.console import error, progress_bar
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -188,7 +188,11 @@ def run_drone(args: argparse.Namespace, console: Console, errors: Console) -> in
         return error(errors, exc)
     if not isinstance(policy, BernoulliPolicy) or policy.normalizer.mean.shape != (15,):
         return error(errors, f"{path}: not a drone policy (thruster bits from 15 inputs)")
-    report = evaluate_landing(policy, episodes, args.first_seed)
+    with contextlib.ExitStack() as stack:
+        on_progress = None
+        if not args.json:
+            on_progress = stack.enter_context(progress_bar(errors, "flying episodes"))
+        report = evaluate_landing(policy, episodes, args.first_seed, on_progress=on_progress)
     result = {"policy": policy.name, **report.to_json()}
     if args.gif is not None:
         frames, ending = episode_frames(policy, args.first_seed)

@@ -12,18 +12,10 @@ import json
 import os
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 from rich.console import Console
 from rich.live import Live
-from rich.progress import (
-    BarColumn,
-    Progress,
-    TaskProgressColumn,
-    TextColumn,
-    TimeRemainingColumn,
-)
 from rich.table import Table
 
 from bridge.options import (
@@ -35,10 +27,10 @@ from bridge.options import (
 from bridge.protocol import ServiceKeys
 from recordings.inspect import Inspection, RecoverReport, inspect_recording, recover
 from recordings.plot import plot_recording
-from recordings.reader import OnProgress, RecordingError
+from recordings.reader import RecordingError
 from recordings.recorder import Recorder, RecorderConfig, RecorderStats, stop_line
 from recordings.replay import ReplayConfig, replay
-from skybridge.console import error, failed
+from skybridge.console import error, failed, progress_bar
 
 
 def _signalled() -> threading.Event:
@@ -372,16 +364,6 @@ def _print_inspection(console: Console, found: Inspection) -> None:
 
 
 # -- plot ---------------------------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def progress_bar(console: Console, description: str) -> Iterator[OnProgress]:
-    """A progress bar on ``console`` while the block reads, gone when it is done; yields the
-    ``on_progress(done, total)`` to give the reader."""
-    columns = (TextColumn(description), BarColumn(), TaskProgressColumn(), TimeRemainingColumn())
-    with Progress(*columns, console=console, transient=True) as progress:
-        task = progress.add_task(description, total=None)
-        yield lambda done, total: progress.update(task, completed=done, total=total)
 
 
 def register_plot(subparsers: argparse._SubParsersAction) -> None:

@@ -69,8 +69,16 @@ def test_a_bernoulli_policy_file_acts_with_thruster_bits(tmp_path):
 
 def test_the_shipped_ppo_policy_lands_at_least_90_percent_of_100_seeds():
     # Seeds 10000.. : no training run resets a drone with them (training seeds its 256 from 0).
-    report = evaluate_landing(load_policy(SHIPPED["ppo"]), episodes=100, first_seed=10_000)
+    heard: list[tuple[int, int]] = []
+    report = evaluate_landing(
+        load_policy(SHIPPED["ppo"]), 100, 10_000, on_progress=lambda *p: heard.append(p)
+    )
     assert report.landed_pct >= 90.0
+    # Progress: the episodes ended so far, rising to all 100, each step that ended some.
+    ended = [done for done, total in heard if total == 100]
+    assert len(ended) == len(heard) > 1
+    assert ended == sorted(set(ended))
+    assert ended[-1] == 100
 
 
 def test_every_shipped_drone_policy_is_a_small_bernoulli_policy_file():
