@@ -86,6 +86,7 @@ class Bus:
         self._alive: set[str] = set()
         self._arrivals: dict[str, int] = {}  # how often each name's token has appeared
         self._queriers: dict[str, zenoh.Querier] = {}  # declared once per key: cheaper gets
+        self._keys: dict[str, Keys] = {}
         self._changed = threading.Condition()
         self._tokens = self.session.liveliness().declare_subscriber(
             Keys(sim, "*", prefix).base, self._on_token, history=True
@@ -103,7 +104,10 @@ class Bus:
             self._changed.notify_all()
 
     def keys(self, bridge: str) -> Keys:
-        return Keys(self.sim, bridge, self.prefix)
+        keys = self._keys.get(bridge)  # built once: a step asks for them every time
+        if keys is None:
+            keys = self._keys[bridge] = Keys(self.sim, bridge, self.prefix)
+        return keys
 
     def alive(self) -> set[str]:
         with self._changed:

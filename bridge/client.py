@@ -215,6 +215,52 @@ class RemoteParallelEnv(_RemoteInstance, ParallelEnv):
         return observations, reply.rewards[0], terminated, truncated, reply.infos[0]
 
 
+def batch_infos(rows: Sequence[dict[str, Any]], num_envs: int) -> dict[str, Any]:
+    """The vector info of ``rows`` (one info dict per env), as Gymnasium's
+    ``VectorEnv._add_info`` builds it row by row: each key an array over the envs (of the type
+    of its first value; ``final_obs`` and other objects an object array), with its ``_key``
+    mask, dicts within as dicts. Built a key at a time: the row-by-row merge was a third of a
+    bus step's CPU on the trainer's side at 16 envs."""
+    infos: dict[str, Any] = {}
+    first_keys = rows[0].keys() if rows else {}.keys()
+    uniform = len(rows) == num_envs and all(row.keys() == first_keys for row in rows)
+    every = list(range(num_envs))
+    for key in first_keys if uniform else dict.fromkeys(key for row in rows for key in row):
+        if uniform:  # every env has every key: the usual step
+            present, values = every, [row[key] for row in rows]
+        else:
+            present = [i for i, row in enumerate(rows) if key in row]
+            values = [rows[i][key] for i in present]
+        first = values[0]
+        if key != "final_obs" and isinstance(first, dict):
+            sub = [{}] * num_envs
+            for i, value in zip(present, values, strict=True):
+                sub[i] = value
+            array = batch_infos(sub, num_envs)
+        elif key != "final_obs" and (
+            type(first) in (int, float, bool) or isinstance(first, np.number)
+        ):
+            if uniform:
+                array = np.array(values, dtype=type(first))
+            else:
+                array = np.zeros(num_envs, dtype=type(first))
+                array[present] = values
+        else:
+            if key == "final_obs" or not isinstance(first, np.ndarray):
+                array = np.full(num_envs, fill_value=None, dtype=object)
+            else:  # arrays of one shape, as Gymnasium assumes
+                array = np.zeros((num_envs, *first.shape), dtype=first.dtype)
+            for i, value in zip(present, values, strict=True):
+                array[i] = value
+        if uniform:
+            mask = np.ones(num_envs, dtype=np.bool_)
+        else:
+            mask = np.zeros(num_envs, dtype=np.bool_)
+            mask[present] = True
+        infos[key], infos[f"_{key}"] = array, mask
+    return infos
+
+
 class RemoteVectorEnv(gym.vector.VectorEnv):
     """``num_envs`` bridged instances as one ``gymnasium.vector.VectorEnv``.
 
@@ -349,9 +395,7 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
         self._arrivals = {bridge: self.bus.arrivals(bridge) for bridge in self.bridges}
         replies = self._with_wait(lambda: self.bus.query_all(calls, ResetReply))
         obs = self._stack([r.observations for r in replies])
-        infos: dict[str, Any] = {}
-        for row, info in enumerate(i for r in replies for i in r.infos):
-            infos = self._add_info(infos, info, row)
+        infos = batch_infos([i for r in replies for i in r.infos], self.num_envs)
         self._last_obs, self._started = obs, True
         return obs, infos
 
@@ -393,10 +437,7 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
             truncated += reply.truncated
             infos_by_row += reply.infos
         obs = np.asarray(observations, dtype=self.single_observation_space.dtype)
-        infos: dict[str, Any] = {}
-        for row, info in enumerate(infos_by_row):
-            if info:
-                infos = self._add_info(infos, info, row)
+        infos = batch_infos(infos_by_row, self.num_envs)
         self._last_obs = obs
         return (
             obs,

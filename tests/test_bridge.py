@@ -9,12 +9,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import sim
 from agent.agent_sims import AGENT_SIMS, C172_A2C_SETTINGS, c172_seed_task_shaping
 from agent.trainer import Trainer, make_config
 from bridge.bus import BridgeError, BridgeRejected
-from bridge.client import RemoteEnv, RemoteVectorEnv
+from bridge.client import RemoteEnv, RemoteVectorEnv, batch_infos
 from bridge.protocol import (
     STATES_PER_MESSAGE,
     Control,
@@ -335,3 +337,41 @@ def test_bridge_task_settings_are_refused_clearly_where_they_cannot_apply(router
     assert "no terrain elevation to set" in capsys.readouterr().err
     assert main([*bridge, "--terrain-ft", "nan"]) == 2
     assert "terrain_elevation_ft" in capsys.readouterr().err
+
+
+# One kind of value per key, as an env's infos have (Gymnasium types a key by its first value).
+_INFO_ROW = st.fixed_dictionaries(
+    {},
+    optional={
+        "in_band": st.booleans(),
+        "steps": st.integers(-1000, 1000),
+        "altitude_error_ft": st.floats(allow_nan=False, allow_infinity=False),
+        "outcome": st.text(max_size=5),
+        "reward_parts": st.dictionaries(st.sampled_from(["a", "b"]), st.floats(-1, 1)),
+        "final_obs": st.lists(st.floats(-1, 1), max_size=3),
+    },
+)
+_INFO_ROWS = st.lists(_INFO_ROW, min_size=1, max_size=6)
+
+
+@settings(max_examples=200, deadline=None)
+@given(rows=_INFO_ROWS)
+def test_batch_infos_builds_what_gymnasiums_add_info_builds(rows):
+    """The key-at-a-time merge the bus step uses gives Gymnasium's row-by-row vector info: the
+    same keys in the same order, the same masks, values and dtypes."""
+    env = gym.vector.SyncVectorEnv([lambda: gym.make("CartPole-v1")] * len(rows))
+    expected: dict = {}
+    for i, row in enumerate(rows):
+        expected = env._add_info(expected, row, i)
+    env.close()
+
+    def same(a, b) -> None:
+        assert list(a) == list(b)
+        for key in a:
+            if isinstance(a[key], dict):
+                same(a[key], b[key])
+            else:
+                assert a[key].dtype == b[key].dtype, key
+                assert a[key].tolist() == b[key].tolist(), key
+
+    same(batch_infos(rows, len(rows)), expected)
