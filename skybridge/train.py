@@ -43,6 +43,7 @@ import argparse
 import contextlib
 import dataclasses
 import json
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -84,11 +85,13 @@ from recordings.process import (
     reports_recording_failure,
 )
 from sim import swarm
+from skybridge.bridge import bridge_processes, worker_counts
 from skybridge.console import error
 
 CHECKPOINT_NAME = "checkpoint.pt"
 POLICY_NAME = "policy.pt"
 EVALUATED_SIMS = ("c172", "c172-residual")  # their policies fly S1 for --eval-every
+BRIDGES_START_S = 60.0  # --bridges: how long the bridges it starts may take to appear
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -118,6 +121,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--remote",
         action="store_true",
         help="train on bridged instances over the bus (RemoteVectorEnv) instead of in-process",
+    )
+    parser.add_argument(
+        "--bridges",
+        type=int,
+        nargs="?",
+        const=os.cpu_count() or 1,
+        default=None,
+        metavar="K",
+        help="with --remote: start K bridge processes for the training (NAME-bridge-0 ..), "
+        "the envs spread over them, and stop them at the end; K left out: one a core "
+        f"({os.cpu_count()} here: the trainer waits while they step). Without a router at "
+        "--connect, one is hosted here",
     )
     parser.add_argument(
         "--steps",
@@ -240,13 +255,24 @@ def build(
         config = make_config(args.algo, **overrides)
         num_envs = config.num_envs
     if args.remote:
+        bridge_sim = agent_sim.bridge_sim or agent_sim.name
+        names = None
+        if args.bridges is not None:
+            if args.bridges > num_envs:
+                raise ValueError(f"--bridges {args.bridges}: more bridges than the {num_envs} envs")
+            names = [f"{args.name}-bridge-{k}" for k in range(args.bridges)]
+            argv = [*bus_argv(args), f"--prefix={args.prefix}"]
+            counts = worker_counts(num_envs, args.bridges)
+            stack.enter_context(bridge_processes(f"{bridge_sim}:{variant}", counts, names, argv))
         envs = RemoteVectorEnv(
-            agent_sim.bridge_sim or agent_sim.name,
+            bridge_sim,
             num_envs,
             session=session,
             prefix=args.prefix,
+            bridges=names,
             wait=True,
             on_wait=on_wait,
+            discover_timeout=5.0 if names is None else BRIDGES_START_S,
         )
     else:
         envs = agent_sim.make_envs(variant, num_envs)
@@ -280,6 +306,8 @@ def run(args: argparse.Namespace) -> int:
         return error(console, "--eval-every and --eval-episodes must be >= 1")
     if args.eval_every is not None and args.sim.partition(":")[0] not in EVALUATED_SIMS:
         return error(console, f"--eval-every flies S1: it is for {list(EVALUATED_SIMS)}")
+    if args.bridges is not None and (not args.remote or args.bridges < 1):
+        return error(console, "--bridges K starts K >= 1 bridges for --remote training")
     args.run_dir = args.run_dir or Path("runs") / time.strftime(f"train-{args.algo}-%Y%m%d-%H%M%S")
     torch.set_num_threads(1)  # small networks: threads only contend with the sims
 
@@ -294,9 +322,11 @@ def run(args: argparse.Namespace) -> int:
 
     with contextlib.ExitStack() as stack:
         try:
-            if args.record is not None and not args.remote and args.zenoh_config is None:
+            hosting = (args.record is not None and not args.remote) or args.bridges is not None
+            if hosting and args.zenoh_config is None:
                 # In-process envs need no router, but the recorder reaches this session
-                # through one: host it where the session connects, or join the one there.
+                # through one, and so do the bridges --bridges starts: host it where the
+                # session connects, or join the one there.
                 stack.enter_context(embedded_router((args.connect or [DEFAULT_ROUTER_ENDPOINT])[0]))
             trainer, session = build(args, stack, report_bridge)
             stack.enter_context(

@@ -446,3 +446,48 @@ def test_eval_record_flies_every_episode_through_the_bus_into_one_mcap(tmp_path)
         load_policy(SHIPPED_C172_POLICY).name,
         "pid",
     }
+
+
+def test_train_bridges_starts_its_bridges_trains_the_in_process_bits_and_stops_them(
+    tmp_path, router_endpoint
+):
+    """``--remote --bridges 2``: two bridge processes of the training's sim start, the envs
+    spread over them, the policy is the in-process run's to the bit, and no bridge process is
+    left after."""
+    common = ["--steps", "160", "--quiet", "--seed", "3", *TRAIN_FAST]
+    over_bus = subprocess.run(
+        skybridge(
+            "agent", "train", "--remote", "--bridges", "2", "--name", "crewed",
+            "--run-dir", str(tmp_path / "bus"), "--connect", router_endpoint, *common,
+        ),
+        capture_output=True, text=True, timeout=180,
+    )  # fmt: skip
+    assert over_bus.returncode == 0, over_bus.stderr
+    for k in (0, 1):
+        assert f"bridge crewed-bridge-{k}: 1 x c172:hold" in over_bus.stderr
+    in_process = subprocess.run(
+        skybridge("agent", "train", "--run-dir", str(tmp_path / "local"), *common),
+        capture_output=True, text=True, timeout=180,
+    )  # fmt: skip
+    assert in_process.returncode == 0, in_process.stderr
+    bus, local = (
+        load_file(tmp_path / run / "policy.pt", POLICY_FORMAT) for run in ("bus", "local")
+    )
+    assert all(torch.equal(bus["actor"][k], local["actor"][k]) for k in local["actor"])
+    left = []  # no bridge process outlives the training
+    for entry in Path("/proc").iterdir():
+        with contextlib.suppress(OSError):
+            if b"crewed-bridge" in (entry / "cmdline").read_bytes():
+                left.append(entry.name)
+    assert left == []
+
+
+def test_train_bridges_refuses_without_remote_or_beyond_the_envs(tmp_path, capsys):
+    for args, message in (
+        (["--bridges", "2"], "--bridges K starts K >= 1 bridges for --remote"),
+        (["--remote", "--bridges", "0"], "--bridges K starts K >= 1"),
+        (["--remote", "--bridges", "3", "--num-envs", "2"], "more bridges than the 2 envs"),
+    ):
+        code = main(["agent", "train", "--run-dir", str(tmp_path / "r"), "--steps", "8", *args])
+        assert code == 2
+        assert message in capsys.readouterr().err

@@ -100,11 +100,74 @@ def test_wait_true_carries_on_when_the_bridge_comes_back(router_endpoint, proces
     env.close()
 
 
+def children_of(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (from /proc)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as stat:
+                    fields = stat.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                found.append(int(entry))
+    return found
+
+
+def test_workers_spread_the_instances_over_processes_that_step_as_the_local_env(router_endpoint):
+    parent = start_bridge_process(router_endpoint, "crew", 3, "--workers", "2")
+    try:
+        remote = RemoteVectorEnv(
+            "c172", 3, connect=[router_endpoint], bridges=["crew-0", "crew-1"], discover_timeout=60
+        )
+        assert [remote.bus.info(bridge).count for bridge in remote.bridges] == [2, 1]
+        assert len(children_of(parent.pid)) == 2
+        local = gym.make_vec(sim.C172_ENV_ID, 3, vectorization_mode="sync")
+        np.testing.assert_array_equal(remote.reset(seed=5)[0], local.reset(seed=5)[0])
+        actions = np.tile(CRUISE, (3, 1))
+        for _ in range(10):
+            np.testing.assert_array_equal(remote.step(actions)[0], local.step(actions)[0])
+        remote.close()
+        local.close()
+        workers = children_of(parent.pid)
+        parent.send_signal(signal.SIGTERM)
+        _, err = parent.communicate(timeout=30)
+        assert parent.returncode == 0, err.decode()
+        for pid in workers:  # stopped and reaped with the parent
+            with pytest.raises(ProcessLookupError):
+                os.kill(pid, 0)
+    finally:
+        stop(parent)
+
+
+def test_a_worker_killed_stops_the_others_and_fails_the_bridge_command(router_endpoint):
+    parent = start_bridge_process(router_endpoint, "frail", 2, "--workers", "2")
+    try:
+        remote = RemoteVectorEnv(
+            "c172", 2, connect=[router_endpoint], bridges=["frail-0", "frail-1"],
+            discover_timeout=60,
+        )  # fmt: skip
+        remote.close()
+        victim, survivor = sorted(children_of(parent.pid))
+        os.kill(victim, signal.SIGKILL)
+        _, err = parent.communicate(timeout=30)
+        assert parent.returncode == 1
+        assert "ended (exit -9); stopping the rest" in err.decode()
+        with pytest.raises(ProcessLookupError):
+            os.kill(survivor, 0)
+    finally:
+        stop(parent)
+
+
 def test_bridge_command_rejects_bad_input_clearly(router_endpoint):
     for args, message in (
         (["--sim", "zeppelin"], "unknown sim"),
         (["--count", "0"], "count"),
         (["--sim", "c172:loop"], "variant"),
+        (["--workers", "0"], "--workers"),
+        (["--workers", "2"], "--workers must be 1..--count (1)"),
+        (["--workers", "2", "--count", "2", "--sim", "zeppelin"], "unknown sim"),
     ):
         process = start_bridge_process(router_endpoint, "bad", 1, *args)
         _, err = process.communicate(timeout=60)
