@@ -39,12 +39,17 @@ def test_one_vector_env_spans_two_bridge_processes(router_endpoint, processes):
         "c172", 4, connect=[router_endpoint], bridges=["span-a", "span-b"], discover_timeout=30
     )
     assert remote.bridges == ["span-a", "span-b"]
-    local = gym.make_vec(sim.C172_ENV_ID, 4, vectorization_mode="sync")
-    np.testing.assert_array_equal(remote.reset(seed=2)[0], local.reset(seed=2)[0])
-    actions = np.tile(CRUISE, (4, 1))
-    for _ in range(20):
-        np.testing.assert_array_equal(remote.step(actions)[0], local.step(actions)[0])
+    steps_as_the_local_env(remote, seed=2, steps=20)
     remote.close()
+
+
+def steps_as_the_local_env(remote: RemoteVectorEnv, seed: int, steps: int) -> None:
+    """``remote`` resets and cruises ``steps`` steps bit for bit as the local vector env."""
+    local = gym.make_vec(sim.C172_ENV_ID, remote.num_envs, vectorization_mode="sync")
+    np.testing.assert_array_equal(remote.reset(seed=seed)[0], local.reset(seed=seed)[0])
+    actions = np.tile(CRUISE, (remote.num_envs, 1))
+    for _ in range(steps):
+        np.testing.assert_array_equal(remote.step(actions)[0], local.step(actions)[0])
     local.close()
 
 
@@ -123,13 +128,8 @@ def test_workers_spread_the_instances_over_processes_that_step_as_the_local_env(
         )
         assert [remote.bus.info(bridge).count for bridge in remote.bridges] == [2, 1]
         assert len(children_of(parent.pid)) == 2
-        local = gym.make_vec(sim.C172_ENV_ID, 3, vectorization_mode="sync")
-        np.testing.assert_array_equal(remote.reset(seed=5)[0], local.reset(seed=5)[0])
-        actions = np.tile(CRUISE, (3, 1))
-        for _ in range(10):
-            np.testing.assert_array_equal(remote.step(actions)[0], local.step(actions)[0])
+        steps_as_the_local_env(remote, seed=5, steps=10)
         remote.close()
-        local.close()
         workers = children_of(parent.pid)
         parent.send_signal(signal.SIGTERM)
         _, err = parent.communicate(timeout=30)
