@@ -228,8 +228,12 @@ def fly(mavproxy: MavproxyShell, listener, folder: Path, speed: float) -> int:
         if msg.seq in waypoints:
             north, east = north_east_m(*waypoints[msg.seq], last.lat / 1e7, last.lon / 1e7)
             at_reach[msg.seq] = math.hypot(north, east)
-        where = f"{at_reach[msg.seq]:.0f} m from it" if msg.seq in at_reach else "(the loiter)"
-        print(f"MISSION_ITEM_REACHED {msg.seq}: {where} at the last position sample")
+        where = (
+            f"{at_reach[msg.seq]:.0f} m from it at the last position sample"
+            if msg.seq in at_reach
+            else "the loiter, its time flown"
+        )
+        print(f"MISSION_ITEM_REACHED {msg.seq}: {where}")
     went_home = _wait_mode(listener, MODE_RTL, 10.0) is not None
     mavproxy.send("rtl")  # MAVProxy's own rtl: answered (already RTL)
     ok = (

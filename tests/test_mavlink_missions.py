@@ -112,7 +112,9 @@ def test_a_ground_station_uploads_a_mission_and_the_policy_flies_it(router_endpo
         assert second.z == pytest.approx((climb + home.altitude / 1000), abs=0.01)
         gcs.mav.set_mode_send(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MODE_AUTO)
         assert receive(gcs, "COMMAND_ACK", command=mav.MAV_CMD_DO_SET_MODE).result == 0
-        receive(gcs, "HEARTBEAT", custom_mode=MODE_AUTO)
+        heartbeat = receive(gcs, "HEARTBEAT", custom_mode=MODE_AUTO)
+        flying = mav.MAV_MODE_FLAG_GUIDED_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
+        assert heartbeat.base_mode & flying == flying  # as ArduPlane's in AUTO
 
         # What `skybridge monitor` shows of it: item 1 of 6 (MISSION_CURRENT's total leaves
         # home out), its distance and cross-track.

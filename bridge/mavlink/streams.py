@@ -12,7 +12,7 @@ from collections.abc import Callable
 from typing import Any
 
 from bridge.mavlink.dialect import mav
-from bridge.mavlink.fleet import MODE_AUTOPILOT, MODE_PAUSED, Fleet, Vehicle
+from bridge.mavlink.fleet import MODE_MANUAL, MODE_PAUSED, Fleet, Vehicle
 from bridge.mavlink.link import CommandHandler, Link, MessageHandler, Outcome
 from sim.units import M_PER_FT, MPS_PER_KT
 
@@ -177,7 +177,7 @@ class Streams:
         base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if airborne:
             base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
-        if mode == MODE_AUTOPILOT:
+        if mode not in (MODE_MANUAL, MODE_PAUSED):  # the autopilot flies: ArduPlane's flags
             base |= mav.MAV_MODE_FLAG_GUIDED_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
         status = mav.MAV_STATE_ACTIVE if airborne and mode != MODE_PAUSED else mav.MAV_STATE_STANDBY
         self.link.send(vehicle).heartbeat_send(
