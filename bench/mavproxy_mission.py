@@ -39,7 +39,7 @@ from agent.policy import SHIPPED_C172_POLICY
 from bridge.mavlink import mav, mavutil
 from bridge.mavlink.fleet import MODE_AUTO, MODE_AUTOPILOT, MODE_RTL
 from bridge.session import open_session
-from sim.units import lat_lon_at, north_east_m
+from sim.units import lat_lon_ahead, north_east_m
 
 RADIUS_M = 250.0
 WAYPOINT, LOITER_TIME, RTL = 16, 19, 20  # MAV_CMD_NAV_*
@@ -55,12 +55,10 @@ def free_udp_port() -> int:
 def mission_file(path: Path, start, home) -> tuple[Path, dict[int, tuple[float, float]]]:
     """The mission of the module docstring as MAVProxy's ``wp save`` writes it (QGC WPL
     110), and the waypoints' positions by item number."""
-    lat0, lon0, course = start.lat / 1e7, start.lon / 1e7, math.radians(start.hdg / 100)
+    lat0, lon0, course = start.lat / 1e7, start.lon / 1e7, start.hdg / 100
 
     def at(ahead_km: float, right_km: float) -> tuple[float, float]:
-        north = 1000.0 * (ahead_km * math.cos(course) - right_km * math.sin(course))
-        east = 1000.0 * (ahead_km * math.sin(course) + right_km * math.cos(course))
-        return lat_lon_at(lat0, lon0, north, east)
+        return lat_lon_ahead(lat0, lon0, course, 1000.0 * ahead_km, 1000.0 * right_km)
 
     above = start.relative_alt / 1000.0  # metres above home
     climb = above + 60.0

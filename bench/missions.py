@@ -41,7 +41,7 @@ from bridge.server import Bridge
 from bridge.session import open_session
 from bridge.sims import SIMS
 from sim.baseline import PIDAutopilot
-from sim.units import lat_lon_at, north_east_m
+from sim.units import lat_lon_ahead, north_east_m
 from skybridge.fly import NAVIGATION_FIELDS, Autopilot
 
 BRIDGE = "missions"
@@ -59,10 +59,7 @@ def mission(start: dict[str, float]) -> list[MissionItem]:
     level = round(start["altitude_ft"] / 100.0) * 100.0
 
     def at(ahead_km: float, right_km: float) -> tuple[float, float]:
-        c = math.radians(course)
-        north = 1000.0 * (ahead_km * math.cos(c) - right_km * math.sin(c))
-        east = 1000.0 * (ahead_km * math.sin(c) + right_km * math.cos(c))
-        return lat_lon_at(lat0, lon0, north, east)
+        return lat_lon_ahead(lat0, lon0, course, 1000.0 * ahead_km, 1000.0 * right_km)
 
     def waypoint(ahead_km: float, right_km: float, altitude_ft: float) -> MissionItem:
         return MissionItem("waypoint", *at(ahead_km, right_km), altitude_ft, radius_m=RADIUS_M)
@@ -92,6 +89,7 @@ class Flight:
     time_home_s: float | None = None
     track: list[tuple[float, float, float]] = field(default_factory=list)  # lat, lon, alt ft
     points: list[tuple[float, float, float]] = field(default_factory=list)  # lat, lon, radius m
+    waypoints: list[int] = field(default_factory=list)  # the mission's waypoint items
 
 
 def fly(session, controller: str, policy, seed: int) -> Flight:
@@ -104,6 +102,7 @@ def fly(session, controller: str, policy, seed: int) -> Flight:
         flight.points = [
             (i.latitude_deg, i.longitude_deg, i.radius_m) for i in items if i.radius_m is not None
         ]
+        flight.waypoints = [k for k, item in enumerate(items) if item.command == "waypoint"]
         autopilot.commands.put(AgentNavigate(mode="auto", mission=items))
         hz = autopilot.env.bridge_info.agent_hz
         leg_started = {"item": -1, "step": 0}
@@ -142,7 +141,6 @@ def fly(session, controller: str, policy, seed: int) -> Flight:
 
 
 def summary(flights: list[Flight]) -> dict[str, float | int]:
-    waypoints = [i for i, item in enumerate(mission(_ORIGIN)) if item.command == "waypoint"]
     capture = [d for f in flights for d in f.capture_m.values()]
     altitude = [e for f in flights for e in f.altitude_error_ft.values()]
     crosstrack = np.concatenate([np.asarray(f.crosstrack_m) for f in flights] or [np.zeros(0)])
@@ -152,9 +150,9 @@ def summary(flights: list[Flight]) -> dict[str, float | int]:
         "flights": len(flights),
         "flown_home": sum(f.outcome == "home" for f in flights),
         "waypoints_inside_radius": sum(
-            f.capture_m.get(i, math.inf) <= RADIUS_M + 10.0 for f in flights for i in waypoints
+            f.capture_m.get(i, math.inf) <= RADIUS_M + 10.0 for f in flights for i in f.waypoints
         ),
-        "waypoints": len(waypoints) * len(flights),
+        "waypoints": sum(len(f.waypoints) for f in flights),
         "capture_median_m": float(np.median(capture)) if capture else math.nan,
         "capture_max_m": float(np.max(capture)) if capture else math.nan,
         "altitude_error_rms_ft": float(np.sqrt(np.mean(np.square(altitude))))
@@ -166,15 +164,6 @@ def summary(flights: list[Flight]) -> dict[str, float | int]:
         "crosstrack_max_m": float(np.max(np.abs(crosstrack))),
         "time_home_median_s": float(np.median(homes)) if homes else math.nan,
     }
-
-
-# A start for the mission's shape alone (which items are waypoints).
-_ORIGIN = {
-    "latitude_deg": 0.0,
-    "longitude_deg": 0.0,
-    "heading_true_deg": 0.0,
-    "altitude_ft": 6000.0,
-}
 
 
 def plot(flights: list[Flight], path: Path) -> Path:

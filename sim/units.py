@@ -27,3 +27,13 @@ def lat_lon_at(
     lat = lat0_deg + math.degrees(north_m / EARTH_RADIUS_M)
     lon = lon0_deg + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(lat0_deg))))
     return lat, lon
+
+
+def lat_lon_ahead(
+    lat0_deg: float, lon0_deg: float, course_deg: float, ahead_m: float, right_m: float
+) -> tuple[float, float]:
+    """The point ``ahead_m`` along ``course_deg`` from an origin and ``right_m`` to its right."""
+    c = math.radians(course_deg)
+    north = ahead_m * math.cos(c) - right_m * math.sin(c)
+    east = ahead_m * math.sin(c) + right_m * math.cos(c)
+    return lat_lon_at(lat0_deg, lon0_deg, north, east)

@@ -14,7 +14,7 @@ import pytest
 
 from bridge.mavlink import mav
 from bridge.mavlink.fleet import MODE_AUTO, MODE_AUTOPILOT, MODE_GUIDED, MODE_RTL
-from sim.units import M_PER_FT, lat_lon_at, north_east_m
+from sim.units import M_PER_FT, lat_lon_ahead, lat_lon_at, north_east_m
 from skybridge.monitor import Track
 from tests.bus import wait_until
 from tests.test_mavlink import command, flying, receive
@@ -80,12 +80,9 @@ def test_a_ground_station_uploads_a_mission_and_the_policy_flies_it(router_endpo
         lat0, lon0 = start.lat / 1e7, start.lon / 1e7
         home = receive(gcs, "HOME_POSITION")
         home_lat, home_lon = home.latitude / 1e7, home.longitude / 1e7
-        course = math.radians(start.hdg / 100)
 
         def ahead(forward: float, right: float) -> tuple[float, float]:
-            north = forward * math.cos(course) - right * math.sin(course)
-            east = forward * math.sin(course) + right * math.cos(course)
-            return lat_lon_at(lat0, lon0, north, east)
+            return lat_lon_ahead(lat0, lon0, start.hdg / 100, forward, right)
 
         rel = mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
         above = start.relative_alt / 1000  # metres above home

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from agent.navigation import GuidanceConfig, Navigator, Position
 from bridge.protocol import AgentNavigate, MissionItem
 from sim.tasks import wrap_degrees
-from sim.units import lat_lon_at, north_east_m
+from sim.units import lat_lon_ahead, lat_lon_at, north_east_m
 
 HOME = (37.6, -122.4, 0.0)  # lat, lon, ft AMSL
 SPEED_MPS = 55.0  # about 107 kt
@@ -289,3 +289,12 @@ def test_config_refuses_values_that_are_not_positive_numbers():
         GuidanceConfig(l1_period_s=0.0)
     with pytest.raises(ValueError, match="loiter_radius_m"):
         GuidanceConfig(loiter_radius_m=math.nan)
+
+
+@pytest.mark.parametrize(
+    ("course", "expected"),
+    [(0.0, (1000.0, 500.0)), (90.0, (-500.0, 1000.0)), (180.0, (-1000.0, -500.0))],
+)
+def test_a_point_ahead_and_right_of_a_course_is_where_the_missions_lay_it(course, expected):
+    north, east = north_east_m(*HOME[:2], *lat_lon_ahead(*HOME[:2], course, 1000.0, 500.0))
+    assert (north, east) == pytest.approx(expected, abs=0.01)

@@ -162,13 +162,14 @@ class Commands:
         if mode not in MODE_NAMES:
             known = ", ".join(f"{number} {name}" for number, name in MODE_NAMES.items())
             return self._denied(vehicle, f"mode {mode}: use {known}")
-        if mode != MODE_PAUSED and self.fleet.agent_of(vehicle) is None and mode != MODE_MANUAL:
+        flown = self.fleet.agent_of(vehicle) is not None
+        if mode not in (MODE_PAUSED, MODE_MANUAL) and not flown:
             return self._denied(vehicle, f"{MODE_NAMES[mode]}: no autopilot flies this aircraft")
         if vehicle.paused != (mode == MODE_PAUSED) and not self.fleet.pause(
             vehicle, mode == MODE_PAUSED
         ):
             return Outcome(mav.MAV_RESULT_FAILED)
-        if mode == MODE_PAUSED or self.fleet.agent_of(vehicle) is None:
+        if mode == MODE_PAUSED or not flown:
             return Outcome(mav.MAV_RESULT_ACCEPTED)
         if mode == MODE_AUTO and not self.fleet.mission_of(vehicle):
             return self._denied(vehicle, "auto: no mission, upload one first")
@@ -194,11 +195,7 @@ class Commands:
     def set_mission_current(
         self, vehicle: Vehicle, p: tuple[float, ...], frame: int | None
     ) -> Outcome:
-        seq = int(p[0])
-        count = len(self.fleet.mission_of(vehicle))
-        if not 1 <= seq <= count:
-            return self._denied(vehicle, f"set current: no item {seq} (1..{count})")
-        return self._navigate(vehicle, AgentNavigate(current=seq - 1))
+        return self._outcome(vehicle, self.fleet.set_mission_current(vehicle, int(p[0])))
 
     def loiter(self, vehicle: Vehicle, p: tuple[float, ...], frame: int | None) -> Outcome:
         radius = abs(p[2]) if math.isfinite(p[2]) and p[2] != 0 else None

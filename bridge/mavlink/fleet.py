@@ -374,6 +374,14 @@ class Fleet:
             self.missions[agent.agent] = list(command.mission)
         return None
 
+    def set_mission_current(self, vehicle: Vehicle, seq: int) -> str | None:
+        """Fly the mission on from MAVLink's item ``seq`` (1 is the first after home); the
+        reason it cannot, or ``None``."""
+        count = len(self.mission_of(vehicle))
+        if not 1 <= seq <= count:
+            return f"set current: no item {seq} (1..{count})"
+        return self.navigate(vehicle, AgentNavigate(current=seq - 1))
+
     def retarget(self, vehicle: Vehicle, target: dict[str, float]) -> str | None:
         """Put ``target`` on the target key of the autopilot flying ``vehicle``; the reason
         it cannot be, or ``None``."""

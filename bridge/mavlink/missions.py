@@ -285,12 +285,7 @@ class Missions:
         self._finish(vehicle, msg, [])
 
     def mission_set_current(self, vehicle: Vehicle, msg: Any) -> None:
-        mission = self.fleet.mission_of(vehicle)
-        if not 1 <= msg.seq <= len(mission):
-            reason = f"set current: no item {msg.seq} (1..{len(mission)})"
-            self.link.statustext(vehicle, mav.MAV_SEVERITY_WARNING, reason)
-            return
-        reason = self.fleet.navigate(vehicle, AgentNavigate(current=msg.seq - 1))
+        reason = self.fleet.set_mission_current(vehicle, msg.seq)
         if reason is not None:
             self.link.statustext(vehicle, mav.MAV_SEVERITY_WARNING, reason)
             return
