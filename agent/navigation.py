@@ -265,7 +265,9 @@ class Navigator:
             return self._loiter(position)
         return guidance
 
-    def _fly_mission(self, position: Position) -> Guidance:
+    def _fly_mission(self, position: Position, can_reach: bool = True) -> Guidance:
+        """The current item's guidance; with ``can_reach``, the item may be reached and the
+        next one begun."""
         if self._restart:
             self._restart = False
             self._begin(0, position, None)
@@ -277,12 +279,13 @@ class Navigator:
         point = (item.latitude_deg, item.longitude_deg)
         if item.command == "waypoint":
             radius = item.radius_m or self.config.waypoint_radius_m
-            guidance = self._leg(position, point, self._acceptance_m(radius, point, position))
+            acceptance = self._acceptance_m(radius, point, position)
+            guidance = self._leg(position, point, acceptance, can_reach)
             if guidance is not None:
                 return guidance
             self._reach(self.current)
             self._begin(self.current + 1, position, point)
-            return self.update(position)
+            return self._after_reach(position)
         if self._circle is None:  # a loiter: fly to its circle, then around it
             radius = item.radius_m or self.config.loiter_radius_m
             self._circle = _Circle(*point, radius, item.clockwise)
@@ -291,12 +294,20 @@ class Navigator:
         done = (item.command == "loiter_turns" and circle.swept_deg >= 360.0 * item.turns) or (
             item.command == "loiter_time" and circle.flown_s >= item.time_s
         )
-        if done and self._heads_for_next(position):
+        if done and can_reach and self._heads_for_next(position):
             self._reach(self.current)
             self._circle = None
             self._begin(self.current + 1, position, None)
-            return self.update(position)
+            return self._after_reach(position)
         return guidance
+
+    def _after_reach(self, position: Position) -> Guidance:
+        """The guidance just after an item is reached: the next item's, which this update does
+        not reach (one item an update, as ArduPlane advances one a loop), so that a mission
+        whose items all lie where the aircraft is, a DO_JUMP loop among them, cannot spin."""
+        if self.mode == "auto":
+            return self._fly_mission(position, can_reach=False)
+        return self.update(position)  # the mission ended: home
 
     def _acceptance_m(
         self, radius_m: float, point: tuple[float, float], position: Position
@@ -374,10 +385,15 @@ class Navigator:
     # -- the guidance laws ----------------------------------------------------------------------
 
     def _leg(
-        self, position: Position, point: tuple[float, float], radius_m: float
+        self,
+        position: Position,
+        point: tuple[float, float],
+        radius_m: float,
+        can_reach: bool = True,
     ) -> Guidance | None:
-        """L1 along the leg from its start to ``point``; ``None`` once the point is reached:
-        within ``radius_m`` of it, or past the line through it square to the leg."""
+        """L1 along the leg from its start to ``point``; with ``can_reach``, ``None`` once the
+        point is reached: within ``radius_m`` of it, or past the line through it square to the
+        leg."""
         north, east = north_east_m(*point, position.latitude_deg, position.longitude_deg)
         distance = math.hypot(north, east)  # the aircraft, from the point
         start_n, start_e = north_east_m(*point, *self._leg_start)
@@ -394,7 +410,7 @@ class Navigator:
             course = _bearing(u_n, u_e) - max(-cap, min(cap, correction))
             if distance < l1:  # the L1 point would lie past the waypoint: aim at it
                 course = _bearing(-north, -east)
-        if distance <= radius_m or along_to_go <= 0.0:
+        if can_reach and (distance <= radius_m or along_to_go <= 0.0):
             return None
         return Guidance(self._heading(course, position), self._altitude, distance, crosstrack)
 

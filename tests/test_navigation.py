@@ -298,3 +298,21 @@ def test_config_refuses_values_that_are_not_positive_numbers():
 def test_a_point_ahead_and_right_of_a_course_is_where_the_missions_lay_it(course, expected):
     north, east = north_east_m(*HOME[:2], *lat_lon_ahead(*HOME[:2], course, 1000.0, 500.0))
     assert (north, east) == pytest.approx(expected, abs=0.01)
+
+
+def test_a_mission_reached_where_the_aircraft_is_advances_one_item_an_update():
+    """Two waypoints inside their radii where the aircraft is and a DO_JUMP between them for
+    ever: each update reaches one item (ArduPlane's one a loop), where it used to recurse
+    until Python's stack ran out."""
+    items = [waypoint(0, 0, 500), waypoint(10, 0, 500), MissionItem("jump", jump_to=0, repeat=-1)]
+    aircraft = PointMass(0.0, 0.0, 0.0)
+    navigator = Navigator(HOME)
+    navigator.command(AgentNavigate(mode="auto", mission=items), aircraft.position())
+    reached = []
+    for _ in range(6):
+        before = navigator.reached
+        assert navigator.update(aircraft.position()) is not None
+        assert navigator.reached == before + 1
+        reached.append(navigator.last_reached)
+    assert reached == [0, 1, 0, 1, 0, 1]
+    assert navigator.mode == "auto"
