@@ -313,6 +313,10 @@ def test_the_autopilot_counts_bad_targets_and_states_and_flies_on(hosted, router
             autopilot.rejected_targets + autopilot.rejected_states + autopilot.rejected_commands
         )
         assert wait_until(lambda: dropped() >= invalid, timeout=60)
+        # The fuzz's valid commands may leave it in a mission, whose waypoints set their own
+        # altitudes: back to holding its targets first, then a target it must fly.
+        session.put("skybridge/agent/pilot/navigate", encode(AgentNavigate(mode="hold")))
+        assert wait_until(lambda: autopilot.navigator.mode == "hold", timeout=20)
         session.put("skybridge/agent/pilot/target", encode(AgentTarget(altitude_ft=6100.0)))
         probe = RemoteEnv("c172", BRIDGE, 0, session=session)
         assert wait_until(
