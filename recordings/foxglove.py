@@ -16,6 +16,7 @@ recording sees; each aircraft is the frame ``<sim>/<bridge>/<i>``, x forward, y 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Annotated, Any
 
@@ -242,12 +243,22 @@ def _cube(centre: tuple[float, ...], size: tuple[float, ...], color: Color) -> C
     )
 
 
+def _everything(topic: str) -> bool:
+    return True
+
+
 @dataclass
 class _Aircraft:
+    name: str
     color: Color
     last_fix_s: float | None = None  # simulated time of the last fix
     last_fix_ns: int = 0  # and its stamp_ns
     last_scene_ns: int | None = None
+
+    def topic(self, leaf: str) -> str:
+        """``foxglove/<sim>/<bridge>/<i>/<leaf>``: the aircraft's ``location``,
+        ``transform`` or ``scene``."""
+        return f"foxglove/{self.name}/{leaf}"
 
 
 @dataclass
@@ -270,6 +281,12 @@ class Deriver:
     budget_hz: float = 500.0
     origin: tuple[float, float] | None = None  # latitude, longitude of the map frame's origin
     _aircraft: dict[str, _Aircraft] = field(default_factory=dict)
+    _names: dict[tuple[str, int], str] = field(default_factory=dict)  # aircraft_of_state's
+
+    @property
+    def aircraft_count(self) -> int:
+        """Aircraft seen so far (with a position), over all keys."""
+        return len(self._aircraft)
 
     def _fix_due(self, craft: _Aircraft, clock: float, now: int) -> bool:
         last = craft.last_fix_s
@@ -281,36 +298,52 @@ class Deriver:
         craft.last_fix_s, craft.last_fix_ns = clock, now
         return True
 
-    def derive(self, key: str, message: Message) -> list[Derived]:
+    def derive(
+        self, key: str, message: Message, wanted: Callable[[str], bool] | None = None
+    ) -> list[Derived]:
         """What a bus message on ``key`` derives: a ``States``' aircraft, an ``Event``'s log
-        line; nothing for the other messages."""
+        line; nothing for the other messages. With ``wanted``, an aircraft's messages only on
+        the topics it accepts (a live server's watched ones): a fix nobody watches costs no
+        encoding, and the timing of the fixes stays what it is without it."""
         if isinstance(message, States):
-            return self.states(key, message)
+            return self.states(key, message, wanted)
         if isinstance(message, Event):
             return self.event(key, message)
         return []
 
-    def states(self, key: str, message: States) -> list[Derived]:
+    def states(
+        self, key: str, message: States, wanted: Callable[[str], bool] | None = None
+    ) -> list[Derived]:
         """What the ``States`` message on ``key`` derives, aircraft by aircraft."""
-        return [d for state in message.states for d in self.state(key, state)]
+        return [d for state in message.states for d in self.state(key, state, wanted)]
 
-    def state(self, key: str, state: State) -> list[Derived]:
+    def state(
+        self, key: str, state: State, wanted: Callable[[str], bool] | None = None
+    ) -> list[Derived]:
         """What one ``State`` of the ``States`` message on ``key`` derives."""
         t = state.telemetry
-        name = aircraft_of_state(key, state)
+        name = self._names.get((key, state.instance))
+        if name is None:
+            name = self._names[key, state.instance] = aircraft_of_state(key, state)
         craft = self._aircraft.get(name)
         if craft is None:
             if "latitude_deg" not in t:
                 return []  # not a sim with a position
-            craft = self._aircraft[name] = _Aircraft(_PALETTE[len(self._aircraft) % 4])
+            craft = self._aircraft[name] = _Aircraft(name, _PALETTE[len(self._aircraft) % 4])
         now = state.stamp_ns
         out: list[Derived] = []
+        wants = wanted or _everything
         if craft.last_scene_ns is None or now - craft.last_scene_ns >= 1_000_000_000:
             craft.last_scene_ns = now
-            out.append(self._scene(name, now, craft.color))
+            if wants(craft.topic("scene")):
+                out.append(self._scene(craft, now))
         clock = t.get("time_s")
         clock = float(clock) if isinstance(clock, int | float) else now / 1e9
         if not self._fix_due(craft, clock, now):
+            return out
+        location, transform = craft.topic("location"), craft.topic("transform")
+        want_location, want_transform = wants(location), wants(transform)
+        if not (want_location or want_transform):
             return out
         try:
             lat, lon = float(t["latitude_deg"]), float(t["longitude_deg"])
@@ -346,20 +379,21 @@ class Deriver:
         )
         lat0, lon0 = self.origin
         north, east = north_east_m(lat0, lon0, lat, lon)
-        transform = FrameTransform(
+        frame = FrameTransform(
             timestamp=stamp,
             parent_frame_id=MAP_FRAME,
             child_frame_id=name,
             translation=Vector3(x=east, y=north, z=alt_m),
             rotation=orientation(heading, pitch, roll),
         )
-        out.append(Derived(f"foxglove/{name}/location", LocationFix, _encoder.encode(fix), now))
-        out.append(
-            Derived(f"foxglove/{name}/transform", FrameTransform, _encoder.encode(transform), now)
-        )
+        if want_location:
+            out.append(Derived(location, LocationFix, _encoder.encode(fix), now))
+        if want_transform:
+            out.append(Derived(transform, FrameTransform, _encoder.encode(frame), now))
         return out
 
-    def _scene(self, name: str, now: int, color: Color) -> Derived:
+    def _scene(self, craft: _Aircraft, now: int) -> Derived:
+        name, color = craft.name, craft.color
         label = TextPrimitive(
             pose=Pose(position=Vector3(x=0.0, y=0.0, z=2.5), orientation=_IDENTITY),
             billboard=True,
@@ -385,7 +419,7 @@ class Deriver:
             models=[],
         )
         update = SceneUpdate(deletions=[], entities=[entity])
-        return Derived(f"foxglove/{name}/scene", SceneUpdate, _encoder.encode(update), now)
+        return Derived(craft.topic("scene"), SceneUpdate, _encoder.encode(update), now)
 
     def event(self, key: str, event: Event) -> list[Derived]:
         level, text = describe_event(event)

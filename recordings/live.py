@@ -9,10 +9,13 @@ the same panels.
 The subscriber only queues a sample; one thread decodes, derives and hands the bytes to the SDK,
 which sends them to the clients subscribed to the channel (nothing to a channel nobody
 watches). While no client subscribes to any channel, the thread only announces the channels of
-keys it has not seen, so a server beside a training run that nobody watches costs little. What
+keys it has not seen, so a server beside a training run that nobody watches costs little; and
+it derives only the aircraft messages someone watches (each once, to announce its channel),
+decoding a ``States`` message no more often than the deriver's budget can use it. What
 the queue cannot hold (``max_queue``: a bus far faster than the thread) is dropped and counted,
 never blocked on: a live view must not slow the bus. A payload that fails its key's schema
-still goes out on its raw channel, as it came, and is counted in ``invalid``.
+still goes out on its raw channel, as it came, and is counted in ``invalid`` (of those the
+server decoded: a ``States`` payload between two of its decodes goes out unchecked).
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from dataclasses import dataclass
 import foxglove as fg
 import zenoh
 
-from bridge.protocol import DEFAULT_PREFIX, ProtocolError, check_prefix, decode
+from bridge.protocol import DEFAULT_PREFIX, ProtocolError, States, check_prefix, decode
 from recordings.channels import SCHEMA_ENCODING, ChannelInfo, bus_channel, derived_channel
 from recordings.foxglove import Deriver
 
@@ -66,9 +69,11 @@ class LiveServer:
         self.stop = threading.Event()
         self.counts = {"messages": 0, "derived": 0, "invalid": 0, "dropped": 0}
         self._drop_lock = threading.Lock()  # subscriber callbacks may run on several threads
-        self._subscriptions: set[tuple[int, int]] = set()  # (client id, channel id)
+        self._subscriptions: dict[tuple[int, int], str] = {}  # (client, channel id) -> topic
+        self._watched: frozenset[str] = frozenset()  # the topics of the subscriptions
         self._context = fg.Context()
         self._channels: dict[str, tuple[ChannelInfo, fg.Channel]] = {}
+        self._states_derived_ns: dict[str, int] = {}  # key -> arrival of the last one derived
         self._deriver = Deriver(
             hz=self.config.foxglove_hz, budget_hz=self.config.foxglove_budget_hz
         )
@@ -95,16 +100,18 @@ class LiveServer:
     @property
     def clients(self) -> int:
         """Clients subscribed to at least one channel."""
-        return len({client for client, _ in set(self._subscriptions)})
+        return len({client for client, _ in list(self._subscriptions)})
 
     # The SDK's ServerListener callbacks (the server calls them on its own thread).
     def on_subscribe(self, client: fg.websocket.Client, channel: fg.websocket.ChannelView) -> None:
-        self._subscriptions.add((client.id, channel.id))
+        self._subscriptions[client.id, channel.id] = channel.topic
+        self._watched = frozenset(self._subscriptions.values())
 
     def on_unsubscribe(
         self, client: fg.websocket.Client, channel: fg.websocket.ChannelView
     ) -> None:
-        self._subscriptions.discard((client.id, channel.id))
+        self._subscriptions.pop((client.id, channel.id), None)
+        self._watched = frozenset(self._subscriptions.values())
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if self._queue.qsize() >= self.config.max_queue:
@@ -132,17 +139,32 @@ class LiveServer:
             return
         info, channel = known or self._open(bus_channel(key, payload))
         channel.log(payload, log_time=log_time)
-        if info.type is None:
+        if info.type is None or (info.type is States and not self._states_due(key, log_time)):
             return
         try:
             message = decode(payload, info.type)
         except ProtocolError:
             self.counts["invalid"] += 1
             return
-        for item in self._deriver.derive(key, message):
+        for item in self._deriver.derive(key, message, self._wanted):
             _, derived = self._channels.get(item.topic) or self._open(derived_channel(item))
             derived.log(item.data, log_time=log_time)
             self.counts["derived"] += 1
+
+    def _wanted(self, topic: str) -> bool:
+        """A derived topic is made while a client watches it, or until it has been announced."""
+        return topic in self._watched or topic not in self._channels
+
+    def _states_due(self, key: str, log_time: int) -> bool:
+        """Whether a ``States`` message on ``key`` is decoded and derived from: at most twice
+        as often as the deriver's budget places a fix for each of its aircraft (twice, so that
+        jitter between arrival and stamp loses none). A lockstep bus far faster than a person
+        can watch then costs the server a decode per fix, not one per step."""
+        interval_ns = self._deriver.aircraft_count * 1e9 / self.config.foxglove_budget_hz / 2
+        if log_time - self._states_derived_ns.get(key, -interval_ns) < interval_ns:
+            return False
+        self._states_derived_ns[key] = log_time
+        return True
 
     def _open(self, info: ChannelInfo) -> tuple[ChannelInfo, fg.Channel]:
         # A schemaless channel (a key outside the layout) has an empty schema, as in MCAP.

@@ -15,7 +15,7 @@ import msgspec
 import numpy as np
 import pytest
 
-from bridge.client import RemoteEnv
+from bridge.client import RemoteEnv, RemoteVectorEnv
 from bridge.health import alive_tokens
 from bridge.protocol import AgentKeys, States, TrainingMetrics, decode
 from bridge.session import open_session
@@ -125,6 +125,37 @@ def test_with_no_client_only_new_keys_are_derived_and_announced(router_endpoint,
     finally:
         env.close()
         session.close()
+
+
+def test_only_the_aircraft_messages_a_client_watches_are_derived(router_endpoint, hosted):
+    hosted("watch", 2)
+    session = open_session(connect=[router_endpoint])
+    live = LiveServer(session, LiveConfig(port=0))
+    envs = RemoteVectorEnv("c172", 2, connect=[router_endpoint], bridges=["watch"])
+    location = "foxglove/c172/watch/1/location"
+    try:
+        with served(live, live.serve):
+            envs.reset(seed=0)  # announces both aircraft's location, transform and scene
+            assert wait_until(lambda: live.counts["derived"] >= 6, timeout=10.0)
+            announced = live.counts["derived"]
+            client = foxglove_client(live.url, 15, 30, location)
+            assert wait_until(lambda: live.clients == 1, timeout=20.0)
+            actions = np.zeros((2, *envs.single_action_space.shape), np.float32)
+            while client.poll() is None:
+                envs.step(actions)
+                time.sleep(0.01)
+            _, messages = read_client(client)
+            assert wait_until(lambda: live.clients == 0, timeout=10.0)
+            made = live.counts["derived"] - announced
+    finally:
+        envs.close()
+        session.close()
+    fixes = [m for m in messages if m["topic"] == location]
+    assert len(fixes) == 15
+    # One aircraft's location alone: not the other's, and neither transform nor scene (without
+    # the watch, 2 aircraft x 2 messages a fix); a fix or two may fall between the client's last
+    # message and its unsubscribe.
+    assert 15 <= made <= 17
 
 
 def test_a_payload_that_fails_its_schema_goes_out_as_it_came_and_serving_goes_on(

@@ -226,6 +226,23 @@ def test_fixes_follow_simulated_time_within_a_wall_clock_budget():
     assert fixes(Deriver(hz=1, budget_hz=1e12), 40, 1, reset_at=15)["location"] == 2 * 3
 
 
+def test_a_deriver_told_the_wanted_topics_makes_only_those_at_the_times_it_would_anyway():
+    telemetry = {k: 0.0 for k in ("longitude_deg", "altitude_ft", "pitch_deg", "roll_deg")}
+    telemetry |= {"latitude_deg": 47.0, "heading_true_deg": 90.0}
+    states = [
+        State("b", k % 3, 1, k // 3, False, k * 1_000_000, {**telemetry, "time_s": 0.01 * k})
+        for k in range(3000)
+    ]
+    wanted = {"foxglove/c172/b/1/location", "foxglove/c172/b/2/scene"}
+    every = [d for s in states for d in Deriver().state("skybridge/c172/b/state", s)]
+    only = [
+        d for s in states for d in Deriver().state("skybridge/c172/b/state", s, wanted.__contains__)
+    ]
+    assert {d.topic for d in every} > wanted
+    assert only == [d for d in every if d.topic in wanted]  # the same bytes at the same stamps
+    assert {d.topic for d in only} == wanted
+
+
 def test_record_replay_record_gives_the_same_messages_on_every_channel(
     flight, router_endpoint, tmp_path
 ):
