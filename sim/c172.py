@@ -185,14 +185,16 @@ def action_to_controls(action: Any) -> tuple[float, float, float, float]:
     if action.shape != (4,):
         raise ValueError(f"action must have shape (4,), got shape {action.shape}")
     ail, ele, rud, thr = action.tolist()
-    if not (
-        math.isfinite(ail) and math.isfinite(ele) and math.isfinite(rud) and math.isfinite(thr)
+    # Every step passes here: one isfinite on the sum (a NaN or an infinity makes it
+    # non-finite), and the values only looked at one by one when it is not.
+    if not math.isfinite(ail + ele + rud + thr) and not all(
+        map(math.isfinite, (ail, ele, rud, thr))
     ):
         raise ValueError(f"action must be finite, got {[ail, ele, rud, thr]}")
-    ail = min(max(ail, -1.0), 1.0)
-    ele = min(max(ele, -1.0), 1.0)
-    rud = min(max(rud, -1.0), 1.0)
-    thr = min(max(thr, -1.0), 1.0)
+    ail = -1.0 if ail < -1.0 else 1.0 if ail > 1.0 else ail
+    ele = -1.0 if ele < -1.0 else 1.0 if ele > 1.0 else ele
+    rud = -1.0 if rud < -1.0 else 1.0 if rud > 1.0 else rud
+    thr = -1.0 if thr < -1.0 else 1.0 if thr > 1.0 else thr
     return ail, -ele, -rud, 0.5 * (thr + 1.0)
 
 

@@ -162,6 +162,19 @@ def test_out_of_range_actions_are_clipped():
     assert action_to_controls([0.0, 0.5, -0.5, 1.0]) == (0.0, -0.5, 0.5, 1.0)
 
 
+def test_the_action_check_refuses_every_non_finite_value_and_clips_the_rest():
+    specials = [np.nan, np.inf, -np.inf, 1e308, -1e308, 0.0, -0.0, 1.0, -1.0, 2.0, 0.3]
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        action = rng.choice(specials + list(rng.uniform(-3, 3, 4)), size=4)
+        if not np.isfinite(action).all():
+            with pytest.raises(ValueError, match="finite"):
+                action_to_controls(action)
+            continue
+        ail, ele, rud, thr = np.clip(action, -1.0, 1.0).tolist()
+        assert action_to_controls(action) == (ail, -ele, -rud, 0.5 * (thr + 1.0))
+
+
 def test_action_signs_follow_pilot_conventions(make_env):
     env = make_env("hold-trimmed")
     for index, field, sign in ((0, 0, 1.0), (1, 1, 1.0), (2, 2, 1.0)):  # p, q, r rates
