@@ -22,7 +22,7 @@ costs a training loop.
    serving one real Foxglove client (``tests/foxglove_client.js --count-only``, Foxglove's
    ``@foxglove/ws-protocol`` on Node, which ``make test`` installs) subscribed to the bridge's
    ``state`` channel and the first aircraft's derived ``location``; the CPU seconds the server
-   and the client used are reported beside. Each round runs every
+   and the client used while their slots trained are reported beside. Each round runs every
    variant once, in an order that rotates from round to round,
    and every variant trains ``--updates`` updates from the same point (weights, optimiser,
    random state, seeded resets of the envs), so all do the very same work and a difference
@@ -43,7 +43,6 @@ import argparse
 import copy
 import json
 import os
-import resource
 import socket
 import statistics
 import subprocess
@@ -165,21 +164,25 @@ def live_foxglove(router: str, session: zenoh.Session, out: Path) -> Iterator[di
                 env={**os.environ, "NODE_PATH": str(NODE_MODULES)},
             )
         time.sleep(0.5)  # connected: the server advertises channels as the bridge publishes
+        started = {"server": process_cpu_s(server.pid), "client": process_cpu_s(client.pid)}
         cpu_s: dict[str, float] = {}
         yield cpu_s
+        # What each used while the slot trained (their start-up left out).
+        cpu_s.update(
+            server=process_cpu_s(server.pid) - started["server"],
+            client=process_cpu_s(client.pid) - started["client"],
+        )
     finally:
-        for name, process in (("client", client), ("server", server)):
+        for process in (client, server):
             if process is not None:
                 process.terminate()
-                # What the process used: the growth of the reaped children's usage.
-                before = children_cpu_s()
                 process.wait(timeout=30)
-                cpu_s[name] = children_cpu_s() - before
 
 
-def children_cpu_s() -> float:
-    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return usage.ru_utime + usage.ru_stime
+def process_cpu_s(pid: int) -> float:
+    """User and system CPU seconds of a running process, its threads included (Linux)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _received(path: Path) -> list[str]:
@@ -284,6 +287,7 @@ def training_run(router: str, n: int, rounds: int, updates: int, folder: Path) -
     outcomes: set[tuple[float, ...]] = set()  # what each slot's training ended with
     written = dropped = served = 0
     live_cpu_s = {"server": 0.0, "client": 0.0}
+    live_s = 0.0  # the foxglove slots' training time
     for k in range(rounds):
         turn = k % len(VARIANTS)
         for name in VARIANTS[turn:] + VARIANTS[:turn]:
@@ -300,6 +304,7 @@ def training_run(router: str, n: int, rounds: int, updates: int, folder: Path) -
                 served += sum(counts.values())
                 for process, seconds in extra.items():
                     live_cpu_s[process] += seconds
+                live_s += updates * trainer.config.batch_size / rates[name][-1]
             outcomes.add(tuple(p.sum().item() for p in slot.model.parameters()))
     envs.close()
     ratios = {
@@ -315,6 +320,7 @@ def training_run(router: str, n: int, rounds: int, updates: int, folder: Path) -
         "dropped": dropped,
         "served": served,
         "live_cpu_s": live_cpu_s,
+        "live_s": live_s,
         "batch": trainer.config.batch_size,
         "identical": len(outcomes) == 1,
     }
@@ -383,8 +389,11 @@ def main() -> None:
         )
         print(
             f"  live foxglove      : {t['median']['foxglove']:>9.0f} env-steps/s (median), "
-            f"{t['served']} messages reached the Foxglove client in all; CPU: server "
-            f"{t['live_cpu_s']['server']:.1f} s, client {t['live_cpu_s']['client']:.1f} s"
+            f"{t['served']} messages reached the Foxglove client in all; CPU while they trained "
+            f"({t['live_s']:.0f} s): server {t['live_cpu_s']['server']:.1f} s "
+            f"({100 * t['live_cpu_s']['server'] / t['live_s']:.1f} % of a core), client "
+            f"{t['live_cpu_s']['client']:.1f} s "
+            f"({100 * t['live_cpu_s']['client'] / t['live_s']:.1f} %)"
         )
         print(f"  ratio with / without: {t['ratio']['record']:.3f} (median of the rounds' ratios)")
         print(f"  ratio null / without: {t['ratio']['null']:.3f}")

@@ -10,16 +10,18 @@ The subscriber only queues a sample; one thread decodes, derives and hands the b
 which sends them to the clients subscribed to the channel (nothing to a channel nobody
 watches). While no client subscribes to any channel, the thread only announces the channels of
 keys it has not seen, so a server beside a training run that nobody watches costs little; and
-it derives only the aircraft messages someone watches (each once, to announce its channel),
-decoding a ``States`` message no more often than the deriver's budget can use it. What
-the queue cannot hold (``max_queue``: a bus far faster than the thread) is dropped and counted,
-never blocked on: a live view must not slow the bus. A payload that fails its key's schema
-still goes out on its raw channel, as it came, and is counted in ``invalid`` (of those the
-server decoded: a ``States`` payload between two of its decodes goes out unchecked).
+it derives only the aircraft messages someone watches (each once, to announce its channel).
+A bridge's ``States`` go out at most ``states_hz`` times a second per key (30: what a panel
+can show; the others are counted in ``thinned``), so a lockstep bus stepping thousands of
+times a second costs a live view what a real-time one does; a recording keeps every message.
+What the queue cannot hold (``max_queue``: a bus far faster than the thread) is dropped and
+counted, never blocked on: a live view must not slow the bus. A payload that fails its key's
+schema still goes out on its raw channel, as it came, and is counted in ``invalid``.
 """
 
 from __future__ import annotations
 
+import math
 import queue
 import threading
 import time
@@ -46,6 +48,7 @@ class LiveConfig:
     foxglove_hz: float = 10.0  # location and transform per aircraft and simulated second
     foxglove_budget_hz: float = 500.0  # ... and per wall-clock second over all aircraft
     max_queue: int = 100_000  # samples waiting for the thread; beyond, they are dropped
+    states_hz: float = 30.0  # States messages a key sends live, at most, a second
 
     def __post_init__(self) -> None:
         check_prefix(self.prefix)
@@ -53,6 +56,8 @@ class LiveConfig:
             raise ValueError(f"port must be 0..65535, got {self.port}")
         if self.foxglove_hz <= 0 or self.foxglove_budget_hz <= 0:
             raise ValueError("foxglove_hz and foxglove_budget_hz must be positive")
+        if not (math.isfinite(self.states_hz) and self.states_hz > 0):
+            raise ValueError(f"states_hz must be a finite number > 0, got {self.states_hz!r}")
         if self.max_queue < 1:
             raise ValueError(f"max_queue must be >= 1, got {self.max_queue}")
 
@@ -67,13 +72,14 @@ class LiveServer:
     def __init__(self, session: zenoh.Session, config: LiveConfig | None = None) -> None:
         self.config = config or LiveConfig()
         self.stop = threading.Event()
-        self.counts = {"messages": 0, "derived": 0, "invalid": 0, "dropped": 0}
-        self._drop_lock = threading.Lock()  # subscriber callbacks may run on several threads
+        self.counts = {"messages": 0, "derived": 0, "invalid": 0, "dropped": 0, "thinned": 0}
+        self._count_lock = threading.Lock()  # subscriber callbacks may run on several threads
         self._subscriptions: dict[tuple[int, int], str] = {}  # (client, channel id) -> topic
         self._watched: frozenset[str] = frozenset()  # the topics of the subscriptions
         self._context = fg.Context()
         self._channels: dict[str, tuple[ChannelInfo, fg.Channel]] = {}
-        self._states_derived_ns: dict[str, int] = {}  # key -> arrival of the last one derived
+        self._states_keys: set[str] = set()  # the keys whose channel carries States
+        self._states_sent_ns: dict[str, int] = {}  # key -> arrival of the last one sent
         self._deriver = Deriver(
             hz=self.config.foxglove_hz, budget_hz=self.config.foxglove_budget_hz
         )
@@ -114,11 +120,18 @@ class LiveServer:
         self._watched = frozenset(self._subscriptions.values())
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        if self._queue.qsize() >= self.config.max_queue:
-            with self._drop_lock:
-                self.counts["dropped"] += 1
-            return
-        self._queue.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        key, log_time = str(sample.key_expr), time.time_ns()
+        # A States message that is not due is let go here, before its bytes are copied out.
+        if key in self._states_keys and not self._states_due(key, log_time):
+            self._count("thinned")
+        elif self._queue.qsize() >= self.config.max_queue:
+            self._count("dropped")
+        else:
+            self._queue.put((key, sample.payload.to_bytes(), log_time))
+
+    def _count(self, name: str) -> None:
+        with self._count_lock:
+            self.counts[name] += 1
 
     def serve(self) -> None:
         """Forward what the bus publishes until :attr:`stop` is set."""
@@ -138,8 +151,10 @@ class LiveServer:
         if known is not None and not self._subscriptions:
             return
         info, channel = known or self._open(bus_channel(key, payload))
+        if info.type is States:
+            self._states_keys.add(key)
         channel.log(payload, log_time=log_time)
-        if info.type is None or (info.type is States and not self._states_due(key, log_time)):
+        if info.type is None:
             return
         try:
             message = decode(payload, info.type)
@@ -156,14 +171,12 @@ class LiveServer:
         return topic in self._watched or topic not in self._channels
 
     def _states_due(self, key: str, log_time: int) -> bool:
-        """Whether a ``States`` message on ``key`` is decoded and derived from: at most twice
-        as often as the deriver's budget places a fix for each of its aircraft (twice, so that
-        jitter between arrival and stamp loses none). A lockstep bus far faster than a person
-        can watch then costs the server a decode per fix, not one per step."""
-        interval_ns = self._deriver.aircraft_count * 1e9 / self.config.foxglove_budget_hz / 2
-        if log_time - self._states_derived_ns.get(key, -interval_ns) < interval_ns:
+        """Whether a ``States`` message on ``key`` goes out (and is derived from): at most
+        ``states_hz`` a second of arrival per key."""
+        last = self._states_sent_ns.get(key)
+        if last is not None and log_time - last < 1e9 / self.config.states_hz:
             return False
-        self._states_derived_ns[key] = log_time
+        self._states_sent_ns[key] = log_time
         return True
 
     def _open(self, info: ChannelInfo) -> tuple[ChannelInfo, fg.Channel]:

@@ -49,6 +49,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="trainer",
         help="--layout: the training agent whose metrics it plots (default trainer)",
     )
+    parser.add_argument(
+        "--states-hz",
+        type=float,
+        default=live.LiveConfig.states_hz,
+        metavar="HZ",
+        help="a bridge's States messages sent live, at most, a second (default "
+        f"{live.LiveConfig.states_hz:g}: what a panel can show; a lockstep bus steps far "
+        "faster, and a recording keeps every message)",
+    )
     add_service_name_argument(parser, "foxglove")
     add_bus_arguments(parser)
     parser.set_defaults(handler=run)
@@ -59,7 +68,9 @@ def run(args: argparse.Namespace) -> int:
     if args.layout is not None:
         return write_layout(args, console)
     try:
-        config = live.LiveConfig(host=args.host, port=args.port, prefix=args.prefix)
+        config = live.LiveConfig(
+            host=args.host, port=args.port, prefix=args.prefix, states_hz=args.states_hz
+        )
         service = ServiceKeys("foxglove", args.name, args.prefix)
         session = open_bus_session(args)
     except ValueError as exc:

@@ -119,7 +119,9 @@ def test_with_no_client_only_new_keys_are_derived_and_announced(router_endpoint,
             derived = live.counts["derived"]
             for _ in range(20):
                 env.step(np.zeros(env.action_space.shape, np.float32))
-            assert wait_until(lambda: live.counts["messages"] >= 22, timeout=10.0)
+            assert wait_until(
+                lambda: live.counts["messages"] + live.counts["thinned"] >= 22, timeout=10.0
+            )
             assert live.counts["derived"] == derived  # nobody watches: nothing more derived
             assert live.clients == 0
     finally:
@@ -158,11 +160,39 @@ def test_only_the_aircraft_messages_a_client_watches_are_derived(router_endpoint
     assert 15 <= made <= 17
 
 
+def test_a_lockstep_bridge_states_go_out_at_most_states_hz_a_second(router_endpoint, hosted):
+    hosted("fast", 1)
+    session = open_session(connect=[router_endpoint])
+    live = LiveServer(session, LiveConfig(port=0, states_hz=20.0))
+    env = RemoteEnv("c172", "fast", connect=[router_endpoint])
+    state_key = "skybridge/c172/fast/state"
+    try:
+        with served(live, live.serve):
+            env.reset(seed=0)
+            assert wait_until(lambda: live.counts["messages"] >= 1, timeout=10.0)
+            client = foxglove_client(live.url, 30, 30, state_key)
+            assert wait_until(lambda: live.clients == 1, timeout=20.0)
+            steps = 0
+            while client.poll() is None:  # as fast as the bridge steps: hundreds a second
+                env.step(np.zeros(env.action_space.shape, np.float32))
+                steps += 1
+            _, messages = read_client(client)
+    finally:
+        env.close()
+        session.close()
+    received_ms = [m["received_ms"] for m in messages if m["topic"] == state_key]
+    assert len(received_ms) == 30
+    assert received_ms[-1] - received_ms[0] >= 29 * 1000 / 20 * 0.9  # 20 a second, not more
+    assert steps > 3 * 30  # the bus ran far faster
+    assert live.counts["thinned"] > 2 * 30
+
+
 def test_a_payload_that_fails_its_schema_goes_out_as_it_came_and_serving_goes_on(
     router_endpoint,
 ):
     session = open_session(connect=[router_endpoint])
-    live = LiveServer(session, LiveConfig(port=0, prefix="livebad"))
+    # (every States payload sent at once: none thinned out)
+    live = LiveServer(session, LiveConfig(port=0, prefix="livebad", states_hz=1e9))
     key = "livebad/c172/b/state"
     good = msgspec.json.encode(States(bridge="b", stamp_ns=time.time_ns(), states=[]))
     try:
@@ -191,6 +221,8 @@ def test_a_payload_that_fails_its_schema_goes_out_as_it_came_and_serving_goes_on
     ("args", "message"),
     [
         (["--port", "70000"], "port must be 0..65535"),
+        (["--states-hz", "0"], "states_hz must be a finite number > 0"),
+        (["--states-hz", "nan"], "states_hz must be a finite number > 0"),
         (["--prefix", "a*"], "prefix part 'a*' must be"),
         (["--layout", "/no-such-folder/layout.json"], "No such file or directory"),
         (["--layout", "unwritten.json", "--layout-bridge", "a b"], "bridge 'a b' must be"),
