@@ -283,11 +283,6 @@ class Deriver:
     _aircraft: dict[str, _Aircraft] = field(default_factory=dict)
     _names: dict[tuple[str, int], str] = field(default_factory=dict)  # aircraft_of_state's
 
-    @property
-    def aircraft_count(self) -> int:
-        """Aircraft seen so far (with a position), over all keys."""
-        return len(self._aircraft)
-
     def _fix_due(self, craft: _Aircraft, clock: float, now: int) -> bool:
         last = craft.last_fix_s
         if last is not None and clock >= last:  # (a clock going back is a new episode)
